@@ -1,0 +1,95 @@
+"""Eval plots as PNGs. Uses ``matplotlib.figure.Figure`` directly (Agg, no pyplot global state),
+so it works headless and never fights another module's backend choice."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+
+def _figure(w: float = 6.0, h: float = 4.0):
+  from matplotlib.figure import Figure
+  fig = Figure(figsize=(w, h), dpi=110, layout="constrained")
+  return fig, fig.add_subplot(1, 1, 1)
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+  fig.savefig(tmp, format="png")
+  os.replace(tmp, path)
+  return path
+
+
+def steps_histogram(steps_by_policy: Mapping[str, np.ndarray], path: str | os.PathLike,
+                    max_steps: int = 200) -> Path:
+  """Histogram of steps to success, one outline per policy (successful episodes only)."""
+  fig, ax = _figure()
+  bins = np.linspace(0, max_steps, min(max_steps, 40) + 1)
+  any_data = False
+  for name, steps in steps_by_policy.items():
+    steps = np.asarray(steps)
+    if steps.size:
+      any_data = True
+      ax.hist(steps, bins=bins, histtype="step", linewidth=1.6,
+              label=f"{name} (n={steps.size}, median {np.median(steps):.0f})")
+  if not any_data:
+    ax.text(0.5, 0.5, "no successful episodes", ha="center", va="center", transform=ax.transAxes)
+  else:
+    ax.legend(fontsize=8)
+  ax.set_xlabel("control steps to success")
+  ax.set_ylabel("episodes")
+  ax.set_xlim(0, max_steps)
+  ax.set_title("Steps to success")
+  return _save(fig, path)
+
+
+def distance_scatter(start: np.ndarray, final: np.ndarray, success: np.ndarray,
+                     path: str | os.PathLike, success_dist: float = 0.05,
+                     title: str = "Final vs start distance") -> Path:
+  """Final against start distance per episode; failures far from the line show coverage gaps."""
+  fig, ax = _figure(5.5, 4.5)
+  start, final = np.asarray(start), np.asarray(final)
+  success = np.asarray(success, bool)
+  ax.scatter(start[success], final[success], s=10, c="tab:green", alpha=0.6,
+             label=f"success ({success.sum()})")
+  ax.scatter(start[~success], final[~success], s=14, c="tab:red", marker="x", alpha=0.8,
+             label=f"failure ({(~success).sum()})")
+  ax.axhline(success_dist, color="k", linestyle="--", linewidth=0.8, label=f"{success_dist:g} m")
+  hi = max(float(start.max(initial=0.1)), float(final.max(initial=0.1))) * 1.05
+  ax.plot([0, hi], [0, hi], color="0.6", linewidth=0.8, label="no progress")
+  ax.set_xlim(0, hi)
+  ax.set_ylim(0, hi)
+  ax.set_xlabel("start distance (m)")
+  ax.set_ylabel("final distance (m)")
+  ax.set_title(title)
+  ax.legend(fontsize=8, loc="upper left")
+  return _save(fig, path)
+
+
+def success_curve(points: Sequence[Mapping], path: str | os.PathLike,
+                  title: str = "Success vs training step") -> Path:
+  """Success (with Wilson 95% bars) per checkpoint; training loss on a twin axis if given."""
+  pts = sorted(points, key=lambda p: p["step"])
+  steps = np.array([p["step"] for p in pts], float)
+  rate = np.array([p["pooled"]["rate"] for p in pts]) * 100
+  lo = np.array([p["pooled"]["ci_low"] for p in pts]) * 100
+  hi = np.array([p["pooled"]["ci_high"] for p in pts]) * 100
+  fig, ax = _figure()
+  ax.errorbar(steps, rate, yerr=[rate - lo, hi - rate], marker="o", capsize=3, color="tab:blue",
+              label="eval success (95% CI)")
+  ax.set_ylim(-2, 102)
+  ax.set_xlabel("training step")
+  ax.set_ylabel("success (%)", color="tab:blue")
+  losses = [(p["step"], p["loss"]) for p in pts if p.get("loss") is not None]
+  if losses:
+    ax2 = ax.twinx()
+    ls, lv = zip(*losses)
+    ax2.plot(ls, lv, color="tab:orange", marker=".", label="train loss")
+    ax2.set_ylabel("train loss", color="tab:orange")
+  ax.set_title(title)
+  return _save(fig, path)

@@ -1,0 +1,106 @@
+"""Success-rate statistics: Wilson score intervals, pooling over seeds, steps to success.
+
+Why Wilson: at the sample sizes we run (10 to a few thousand episodes) and rates near 0 or 1,
+the normal ("Wald") interval collapses to zero width or leaves [0, 1]; Wilson stays honest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Iterable, Sequence
+
+import numpy as np
+
+Z95 = 1.96  # two-sided 95% normal quantile (1.95996...), rounded as usually quoted
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+  """Wilson score interval for ``successes`` out of ``n`` trials (default 95%)."""
+  successes, n = int(successes), int(n)
+  if n < 0 or successes < 0 or successes > n:
+    raise ValueError(f"wilson_interval: need 0 <= successes <= n, got {successes}/{n}")
+  if n == 0:
+    return (0.0, 1.0)  # no data: the whole range
+  p = successes / n
+  z2 = z * z
+  denom = 1.0 + z2 / n
+  centre = (p + z2 / (2 * n)) / denom
+  half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
+  # Clamp rounding dust so 0/n gives exactly 0 and n/n exactly 1.
+  return (max(0.0, centre - half) if successes else 0.0,
+          min(1.0, centre + half) if successes < n else 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SuccessStats:
+  """Success rate with its 95% Wilson interval and steps-to-success over one group of episodes."""
+  episodes: int
+  successes: int
+  rate: float
+  ci_low: float
+  ci_high: float
+  mean_steps: float | None  # over successful episodes only; None when there are none
+  median_steps: float | None
+  mean_final_distance: float | None
+
+  def to_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+  def fmt(self, digits: int = 1) -> str:
+    """``"90.0% [59.6, 98.2] (9/10)"``: rate, CI and counts, for tables and logs."""
+    return (f"{100 * self.rate:.{digits}f}% [{100 * self.ci_low:.{digits}f}, "
+            f"{100 * self.ci_high:.{digits}f}] ({self.successes}/{self.episodes})")
+
+
+def success_stats(success: Sequence[bool] | np.ndarray, steps: Sequence[int] | np.ndarray,
+                  final_distance: Sequence[float] | np.ndarray | None = None,
+                  z: float = Z95) -> SuccessStats:
+  """Stats for one group of episodes; ``steps`` counts control steps until done."""
+  success = np.asarray(success, dtype=bool).reshape(-1)
+  steps = np.asarray(steps).reshape(-1)
+  if success.shape != steps.shape:
+    raise ValueError(f"success_stats: success {success.shape} and steps {steps.shape} differ")
+  n, k = int(success.size), int(success.sum())
+  lo, hi = wilson_interval(k, n, z)
+  ok = steps[success]
+  fd = None
+  if final_distance is not None and n:
+    fd = float(np.mean(np.asarray(final_distance, dtype=np.float64)))
+  return SuccessStats(
+      episodes=n, successes=k, rate=(k / n if n else 0.0), ci_low=lo, ci_high=hi,
+      mean_steps=float(ok.mean()) if ok.size else None,
+      median_steps=float(np.median(ok)) if ok.size else None,
+      mean_final_distance=fd)
+
+
+def pooled_stats(groups: Iterable[SuccessStats | tuple]) -> SuccessStats:
+  """Pool per-seed groups into one: counts add, the CI is Wilson on the pooled counts.
+
+  Accepts ``(success, steps[, final_distance])`` array tuples (exact medians) or, for the
+  counts only, ``SuccessStats`` (medians cannot be pooled from summaries and come back None
+  unless there is a single group).
+  """
+  groups = list(groups)
+  if groups and all(isinstance(g, tuple) for g in groups):
+    succ = np.concatenate([np.asarray(g[0], bool).reshape(-1) for g in groups])
+    steps = np.concatenate([np.asarray(g[1]).reshape(-1) for g in groups])
+    fds = [g[2] for g in groups if len(g) > 2 and g[2] is not None]
+    fd = np.concatenate([np.asarray(f).reshape(-1) for f in fds]) if len(fds) == len(groups) else None
+    return success_stats(succ, steps, fd)
+  if not all(isinstance(g, SuccessStats) for g in groups):
+    raise TypeError("pooled_stats: pass all SuccessStats or all (success, steps) tuples")
+  if len(groups) == 1:
+    return groups[0]
+  n = sum(g.episodes for g in groups)
+  k = sum(g.successes for g in groups)
+  lo, hi = wilson_interval(k, n)
+  mean_steps = None
+  if k:
+    mean_steps = sum(g.mean_steps * g.successes for g in groups if g.successes) / k
+  fd = None
+  if n and all(g.mean_final_distance is not None for g in groups if g.episodes):
+    fd = sum(g.mean_final_distance * g.episodes for g in groups if g.episodes) / n
+  return SuccessStats(episodes=n, successes=k, rate=(k / n if n else 0.0), ci_low=lo,
+                      ci_high=hi, mean_steps=mean_steps, median_steps=None,
+                      mean_final_distance=fd)

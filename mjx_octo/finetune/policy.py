@@ -1,0 +1,313 @@
+"""Octo as a closed-loop Policy (docs/CONTRACTS.md), and its loaders for ``train.eval``.
+
+Per control step, for all N envs at once, one jitted call: push the rendered frames
+into each env's history window (the first frame of an episode fills the window, the
+padded slots masked by ``timestep_pad_mask``, exactly as in training), run the
+transformer and the diffusion sampler (a ``lax.scan``), denormalise with the
+dataset's mean/std, and convert radians to env units (/ ACTION_SCALE, clipped to
+[-1, 1]). With ``actions_per_chunk = k`` a chunk is sampled every k steps and its
+actions are executed in turn. The program takes the params as an argument and is
+cached per (module, shapes), so the evals during training and every checkpoint of a
+run share one compile.
+
+Loaders: ``octo`` (a finetune run dir, one of its ``checkpoints/<step>`` dirs, or an
+exported octo-layout dir) and ``octo-zero-shot`` (pretrained backbone, fresh head).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ACTION_SCALE = 0.1  # rad per env action unit (mjx_octo.envs.ACTION_SCALE)
+DEFAULT_INSTRUCTION = "reach the green target"
+_PROGRAMS: dict[tuple, Any] = {}
+
+
+def action_scale() -> float:
+  try:
+    from mjx_octo import envs
+    return float(envs.ACTION_SCALE)
+  except (ImportError, AttributeError):
+    return ACTION_SCALE
+
+
+def _sample_chunk(module, params, obs, tasks, key):
+  """(N, horizon, action_dim) normalised actions for the last window step."""
+  def body(mdl):
+    out = mdl.octo_transformer(obs, tasks, obs["timestep_pad_mask"], train=False)
+    return mdl.heads["action"].predict_action(out, rng=key, train=False)
+  return module.apply({"params": params}, method=body)
+
+
+def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...]):
+  cache_key = (id(module), window, k, cams)
+  hit = _PROGRAMS.get(cache_key)
+  if hit is not None and hit[0] is module:
+    return hit[1]
+
+  def act(params, tasks, stats, carry, images, key):
+    t = carry["t"]
+    hist = {}
+    for cam in cams:
+      img = images[cam]
+      rolled = jnp.concatenate([carry["hist"][cam][:, 1:], img[:, None]], axis=1)
+      fresh = jnp.broadcast_to(img[:, None], rolled.shape)
+      hist[cam] = jnp.where(t == 0, fresh, rolled)
+    n = next(iter(images.values())).shape[0]
+    tpm = jnp.broadcast_to(jnp.arange(window)[None] >= (window - 1 - t), (n, window))
+    obs = {**hist, "timestep_pad_mask": tpm,
+           "pad_mask_dict": {c: jnp.ones((n, window), bool) for c in cams}}
+    tasks_n = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape[1:]), tasks)
+
+    def plan(_):
+      return _sample_chunk(module, params, obs, tasks_n, key)
+
+    if k == 1:
+      chunk = plan(None)
+    else:
+      chunk = jax.lax.cond(t % k == 0, plan, lambda _: carry["chunk"], None)
+    a = chunk[:, t % k]
+    rad = a * stats["std"] + stats["mean"]
+    action = jnp.clip(rad / stats["scale"], -1.0, 1.0)
+    return {"hist": hist, "t": t + 1, "chunk": chunk}, action
+
+  fn = jax.jit(act)
+  _PROGRAMS[cache_key] = (module, fn)
+  return fn
+
+
+class OctoPolicy:
+  """Batched Octo policy over N envs; ``act`` is one jitted call per control step."""
+
+  needs_images = True
+
+  def __init__(self, module: Any, params: Any, tasks: Mapping[str, Any], action_mean: Any,
+               action_std: Any, *, window: int, action_horizon: int, action_dim: int,
+               image_shapes: Mapping[str, Sequence[int]], actions_per_chunk: int = 1,
+               name: str = "octo", info: Mapping[str, Any] | None = None):
+    if not 1 <= actions_per_chunk <= action_horizon:
+      raise ValueError(f"OctoPolicy: actions_per_chunk must be in [1, {action_horizon}], got "
+                       f"{actions_per_chunk} (--actions-per-chunk)")
+    self.name = name
+    self.module, self.params = module, params
+    self.tasks = jax.tree.map(jnp.asarray, dict(tasks))
+    self.window, self.horizon, self.action_dim = int(window), int(action_horizon), int(action_dim)
+    self.k = int(actions_per_chunk)
+    self.image_shapes = {k: tuple(v) for k, v in image_shapes.items()}  # "image_primary" -> (H,W,3)
+    mean, std = (np.asarray(x, np.float32).reshape(-1) for x in (action_mean, action_std))
+    if mean.shape != (self.action_dim,) or std.shape != (self.action_dim,):
+      raise ValueError(f"OctoPolicy: action stats {mean.shape}/{std.shape} do not match the "
+                       f"head's action_dim {self.action_dim}")
+    self.stats = {"mean": jnp.asarray(mean), "std": jnp.asarray(std),
+                  "scale": jnp.asarray(action_scale(), jnp.float32)}
+    self.info = {"params": _param_count(params), "input": "+".join(
+        "overhead" if c == "image_primary" else c.removeprefix("image_") for c in self.image_shapes),
+        "training": "", **dict(info or {})}
+    self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)))
+
+  def init_carry(self, num_envs: int) -> dict[str, Any]:
+    hist = {c: jnp.zeros((num_envs, self.window, *s), jnp.uint8)
+            for c, s in self.image_shapes.items()}
+    return {"hist": hist, "t": jnp.zeros((), jnp.int32),
+            "chunk": jnp.zeros((num_envs, self.horizon, self.action_dim), jnp.float32)}
+
+  def act(self, carry: Any, obs: Mapping[str, Any], key: jax.Array) -> tuple[Any, jax.Array]:
+    images = {}
+    for cam, shape in self.image_shapes.items():
+      if cam not in obs:
+        raise KeyError(f"OctoPolicy: obs lacks {cam!r} (has {sorted(obs)}); the model reads "
+                       f"{sorted(self.image_shapes)}")
+      img = obs[cam]
+      if tuple(img.shape[1:]) != shape:
+        raise ValueError(f"OctoPolicy: obs[{cam!r}] frames are {tuple(img.shape[1:])}, the model "
+                         f"was built for {shape}; render at the model's camera sizes")
+      images[cam] = jnp.asarray(img, jnp.uint8)
+    return self._act(self.params, self.tasks, self.stats, carry, images, key)
+
+
+def _param_count(params: Any) -> int:
+  return int(sum(int(np.prod(np.shape(x))) for path, x in
+                 jax.tree_util.tree_leaves_with_path(params)
+                 if "hf_model" not in jax.tree_util.keystr(path)))
+
+
+# ------------------------------------------------------------------- building from a model
+
+
+def instruction_of(config: Mapping[str, Any]) -> str:
+  return str(dict(config.get("finetune", {})).get("instruction", DEFAULT_INSTRUCTION))
+
+
+def make_tasks(model: Any, instruction: str) -> dict[str, Any]:
+  """Tasks for one instruction (batch 1), language precomputed by the frozen encoder."""
+  if model.text_processor is None:
+    ex = model.example_batch["task"]
+    tasks = {k: np.asarray(v)[:1] for k, v in ex.items() if k != "pad_mask_dict"}
+    tasks["pad_mask_dict"] = {k: np.asarray(v)[:1] for k, v in ex.get("pad_mask_dict", {}).items()}
+    log.info("text_processor null: using the example batch's task (language ids) as the task")
+  else:
+    tasks = model.create_tasks(texts=[instruction])
+  try:
+    return model.encode_tasks(tasks)
+  except ValueError:  # no language encoder: nothing to precompute
+    return dict(tasks)
+
+
+def image_shapes_of(model: Any) -> dict[str, tuple[int, ...]]:
+  obs = model.example_batch["observation"]
+  return {k: tuple(np.shape(v)[2:]) for k, v in obs.items() if k.startswith("image_")}
+
+
+def head_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:
+  return dict(config["model"]["heads"]["action"].get("kwargs", {}))
+
+
+def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.ndarray, np.ndarray]:
+  """mean/std from ``dataset_statistics``: ours ({"action": ...}) or octo's ({name: {"action"}})."""
+  if stats is None:
+    raise ValueError(f"{where}: no dataset_statistics.json; cannot denormalise actions")
+  if "action" not in stats:
+    names = [k for k, v in stats.items() if isinstance(v, Mapping) and "action" in v]
+    if len(names) != 1:
+      raise ValueError(f"{where}: dataset_statistics has no 'action' entry (datasets: {names})")
+    stats = stats[names[0]]
+  act = stats["action"]
+  return np.asarray(act["mean"], np.float32), np.asarray(act["std"], np.float32)
+
+
+def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int = 1,
+                      tasks: Mapping[str, Any] | None = None, stats: Any = None,
+                      name: str = "octo", info: Mapping[str, Any] | None = None) -> OctoPolicy:
+  """An OctoPolicy for ``model`` (an ``OctoModel``), optionally with other ``params``."""
+  cfg = model.config
+  head = head_kwargs(cfg)
+  mean, std = action_stats_of(model.dataset_statistics if stats is None else stats,
+                              "OctoPolicy") if not isinstance(stats, tuple) else stats
+  window = int(np.shape(model.example_batch["observation"]["timestep_pad_mask"])[1])
+  return OctoPolicy(model.module, model.params if params is None else params,
+                    make_tasks(model, instruction_of(cfg)) if tasks is None else tasks,
+                    mean, std, window=window, action_horizon=int(head.get("action_horizon", 1)),
+                    action_dim=int(head.get("action_dim", 7)),
+                    image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
+                    name=name, info=info)
+
+
+# ------------------------------------------------------------------- loaders
+
+
+def _compute_dtype() -> Any:
+  return jnp.bfloat16 if jax.default_backend() != "cpu" else jnp.float32
+
+
+def resolve_checkpoint(path: str | Path) -> tuple[str, Path, int | None]:
+  """("export", dir, None) | ("train", run_dir, step) for a run dir, step dir or export dir."""
+  p = Path(path)
+  if (p / "config.json").is_file() and (p / "example_batch.msgpack").is_file():
+    return "export", p, None
+  if p.name.isdigit() and p.parent.name == "checkpoints" and (p.parent.parent / "model").is_dir():
+    return "train", p.parent.parent, int(p.name)
+  if (p / "checkpoints").is_dir() and (p / "model").is_dir():
+    steps = sorted(int(d.name) for d in (p / "checkpoints").iterdir() if d.name.isdigit())
+    if (p / "export" / "config.json").is_file():
+      return "export", p / "export", None
+    if steps:
+      return "train", p, steps[-1]
+  raise FileNotFoundError(
+      f"--checkpoint {p}: not an Octo checkpoint (want a train.octo_ft run dir, one of its "
+      f"checkpoints/<step> dirs, or a dir with config.json + example_batch.msgpack)")
+
+
+def load_model_and_params(path: str | Path) -> tuple[Any, Any, int | None]:
+  """(OctoModel, params, step) for any path ``resolve_checkpoint`` accepts."""
+  from mjx_octo.octo import OctoModel
+  from mjx_octo.octo import checkpoint as octo_ckpt
+
+  kind, root, step = resolve_checkpoint(path)
+  if kind == "export":
+    model = OctoModel.load_pretrained(root, dtype=_compute_dtype())
+    return model, model.params, octo_ckpt.latest_step(root)
+  mdir = root / "model"
+  config = octo_ckpt.read_config(mdir)
+  batch = octo_ckpt.read_example_batch(mdir)
+  model = OctoModel.from_config(config, batch, text_processor="config", dtype=_compute_dtype(),
+                                dataset_statistics=octo_ckpt.read_dataset_statistics(mdir))
+  from mjx_octo.finetune.checkpointing import Checkpointer
+  ck = Checkpointer(root / "checkpoints", keep=10**6, async_save=False)
+  try:
+    params = ck.restore_params(step, model.params)
+  finally:
+    ck.close()
+  return model, params, step
+
+
+def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, **_: Any) -> OctoPolicy:
+  """``--policy octo --checkpoint DIR``: a finetuned model of ours."""
+  if checkpoint is None:
+    raise ValueError("--policy octo needs --checkpoint DIR (a train.octo_ft run dir, one of its "
+                     "checkpoints/<step> dirs, or an exported model dir)")
+  model, params, step = load_model_and_params(checkpoint)
+  ft = dict(model.config.get("finetune", {}))
+  return policy_from_model(model, params, actions_per_chunk=actions_per_chunk, name="octo",
+                           info={"training": f"finetuned {step} steps" if step else "finetuned",
+                                 "checkpoint": str(checkpoint), **{k: ft[k] for k in ft
+                                                                   if k in ("model", "pretrained")}})
+
+
+def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 1,
+                               model: str = "octo_small", **_: Any) -> OctoPolicy:
+  """``--policy octo-zero-shot``: pretrained backbone (or a fresh preset), untrained 7-dim head.
+
+  Actions are denormalised with the checkpoint's statistics when it has 7-dim ones, else
+  left in normalised units (mean 0, std 1 rad): the baseline the seed measured at 0%.
+  """
+  from mjx_octo.octo import OctoModel, load_config, make_example_batch, swap_head
+
+  if checkpoint is not None:
+    pre = OctoModel.load_pretrained(checkpoint, dtype=_compute_dtype())
+    config = json.loads(json.dumps(pre.config))
+    config["model"]["heads"]["action"]["kwargs"].update(action_horizon=4, action_dim=7)
+    m, report = swap_head(pre, config, reinit=("heads_action/*",), dtype=_compute_dtype())
+    log.info("zero-shot: %s", report.summary())
+  else:
+    config = load_config(model)
+    m = OctoModel.from_config(config, make_example_batch(config), text_processor="config",
+                              dtype=_compute_dtype())
+  try:
+    mean, std = action_stats_of(m.dataset_statistics, "octo-zero-shot")
+    if mean.shape != (7,):
+      raise ValueError
+  except (ValueError, KeyError, TypeError):
+    mean, std = np.zeros(7, np.float32), np.ones(7, np.float32)
+  return policy_from_model(m, actions_per_chunk=actions_per_chunk, stats=(mean, std),
+                           name="octo-zero-shot",
+                           info={"training": "0 (pretrained)" if checkpoint else "0 (random init)"})
+
+
+def list_run_checkpoints(run_dir: str) -> list[dict[str, Any]]:
+  """Every train checkpoint of a run, for ``train.eval --training-curve``."""
+  root = Path(run_dir)
+  ck = root / "checkpoints"
+  if not ck.is_dir():
+    raise FileNotFoundError(f"{root}: no checkpoints/ (not a train.octo_ft run dir)")
+  return [{"step": int(d.name), "checkpoint": str(d)}
+          for d in sorted(ck.iterdir(), key=lambda d: int(d.name) if d.name.isdigit() else -1)
+          if d.name.isdigit()]
+
+
+def _register() -> None:
+  from mjx_octo.evaluation.policies import register_checkpoint_lister, register_policy_loader
+  register_policy_loader("octo", load_octo_policy)
+  register_policy_loader("octo-zero-shot", load_octo_zero_shot_policy)
+  register_checkpoint_lister("octo", list_run_checkpoints)
+
+
+_register()

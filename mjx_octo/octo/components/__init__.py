@@ -1,0 +1,1 @@
+"""Octo building blocks, one concept per file (tokenizers, block transformer, heads, ...)."""

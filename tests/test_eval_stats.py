@@ -1,0 +1,79 @@
+"""Wilson intervals against published values, pooling over seeds, steps to success, tables."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mjx_octo.evaluation import tables
+from mjx_octo.evaluation.stats import pooled_stats, success_stats, wilson_interval
+
+# (successes, n) -> Wilson 95% interval (z = 1.96), as quoted in the literature
+# (e.g. Newcombe 1998, Brown, Cai & DasGupta 2001) and by statsmodels' proportion_confint.
+KNOWN = [
+    ((9, 10), (0.5958, 0.9821)),
+    ((0, 10), (0.0, 0.2775)),
+    ((10, 10), (0.7225, 1.0)),
+    ((50, 100), (0.4038, 0.5962)),
+    ((1, 10), (0.0179, 0.4042)),
+    ((81, 263), (0.2553, 0.3662)),  # Newcombe's example 81/263
+    ((0, 1), (0.0, 0.7935)),
+]
+
+
+@pytest.mark.parametrize("counts,expected", KNOWN)
+def test_wilson_known_values(counts, expected):
+  lo, hi = wilson_interval(*counts)
+  assert lo == pytest.approx(expected[0], abs=1e-4)
+  assert hi == pytest.approx(expected[1], abs=1e-4)
+
+
+def test_wilson_properties():
+  for n in (1, 7, 100, 1000):
+    for k in range(0, n + 1, max(1, n // 7)):
+      lo, hi = wilson_interval(k, n)
+      assert 0.0 <= lo <= k / n <= hi <= 1.0
+  # Symmetric: k/n and (n-k)/n mirror each other.
+  lo, hi = wilson_interval(3, 20)
+  lo2, hi2 = wilson_interval(17, 20)
+  assert lo == pytest.approx(1 - hi2) and hi == pytest.approx(1 - lo2)
+  # Narrows with n at a fixed rate.
+  assert np.diff([np.subtract(*wilson_interval(n // 2, n)[::-1]) for n in (10, 100, 1000)]).max() < 0
+  assert wilson_interval(0, 0) == (0.0, 1.0)
+  with pytest.raises(ValueError, match="successes <= n"):
+    wilson_interval(11, 10)
+
+
+def test_success_stats_steps():
+  s = success_stats([True, False, True, True], [10, 200, 30, 20], [0.04, 0.3, 0.01, 0.02])
+  assert (s.episodes, s.successes, s.rate) == (4, 3, 0.75)
+  assert s.mean_steps == pytest.approx(20.0) and s.median_steps == pytest.approx(20.0)
+  assert s.mean_final_distance == pytest.approx(0.0925)
+  assert (s.ci_low, s.ci_high) == wilson_interval(3, 4)
+  none = success_stats([False, False], [200, 200])
+  assert none.mean_steps is None and none.median_steps is None and none.rate == 0.0
+  assert "9/10" in success_stats([True] * 9 + [False], [5] * 10).fmt()
+
+
+def test_pooled_over_seeds():
+  a = ([True] * 9 + [False], list(range(1, 11)))
+  b = ([True] * 5 + [False] * 5, [100] * 10)
+  pooled = pooled_stats([a, b])
+  assert (pooled.successes, pooled.episodes) == (14, 20)
+  assert (pooled.ci_low, pooled.ci_high) == wilson_interval(14, 20)
+  assert pooled.mean_steps == pytest.approx((sum(range(1, 10)) + 500) / 14)
+  assert pooled.median_steps == pytest.approx(np.median(list(range(1, 10)) + [100] * 5))
+  # From summaries: the same counts and mean; the median cannot be pooled.
+  from_summ = pooled_stats([success_stats(*a), success_stats(*b)])
+  assert from_summ.successes == 14 and from_summ.mean_steps == pytest.approx(pooled.mean_steps)
+  assert from_summ.median_steps is None and math.isclose(from_summ.ci_low, pooled.ci_low)
+
+
+def test_markdown_tables():
+  s = success_stats([True] * 9 + [False], [12] * 9 + [200])
+  t = tables.headline_table([{"policy": "teacher", "pooled": s,
+                              "info": {"params": 150_000, "input": "state", "training": "SAC"}}])
+  lines = t.splitlines()
+  assert lines[0].startswith("| policy") and set(lines[1]) <= {"|", "-"}
+  assert "90.0% [59.6, 98.2]" in t and "150.0K" in t and "9/10" in t and "12.0" in t
+  assert tables.fmt_params(27_042_060) == "27.0M" and tables.fmt_params(None) == "—"

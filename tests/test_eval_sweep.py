@@ -1,0 +1,177 @@
+"""Eval outputs: the per-episode CSV/JSON schema, the policy registry and hook, and a tiny
+``python -m train.eval`` sweep end to end (random policy, a tiny teacher, a training curve)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_octo.evaluation import episodes as ep_io
+from mjx_octo.evaluation import policies
+from mjx_octo.evaluation.episodes import EpisodeRecord, EpisodeSchemaError
+
+
+def _records(n=5):
+  rng = np.random.default_rng(0)
+  return [EpisodeRecord(policy="p", seed=s, episode=i, success=bool(i % 2), steps=int(rng.integers(1, 200)),
+                        start_distance=float(rng.random()), final_distance=float(rng.random() / 3),
+                        min_distance=float(rng.random() / 4), target=tuple(rng.random(3).tolist()),
+                        init_qpos=tuple(rng.normal(size=7).tolist()),
+                        checkpoint_step=None if s == 0 else 1000)
+          for s in (0, 1) for i in range(n)]
+
+
+def test_schema_round_trip(tmp_path):
+  recs = _records()
+  ep_io.write_csv(tmp_path / "e.csv", recs)
+  ep_io.write_json(tmp_path / "e.json", recs, {"policy": "p"})
+  assert ep_io.read_csv(tmp_path / "e.csv") == recs  # exact: floats written with repr
+  back, meta = ep_io.read_json(tmp_path / "e.json")
+  assert back == recs and meta == {"policy": "p"}
+  header = (tmp_path / "e.csv").read_text().splitlines()[0].split(",")
+  assert tuple(header) == ep_io.CSV_COLUMNS
+  doc = json.loads((tmp_path / "e.json").read_text())
+  assert doc["schema_version"] == ep_io.SCHEMA_VERSION
+  assert set(doc["episodes"][0]) == {f.name for f in __import__("dataclasses").fields(EpisodeRecord)}
+  cols = ep_io.records_to_arrays(recs)
+  assert cols["target"].shape == (10, 3) and cols["success"].sum() == 4
+
+
+def test_schema_errors_name_file_and_row(tmp_path):
+  ep_io.write_csv(tmp_path / "e.csv", _records(2))
+  text = (tmp_path / "e.csv").read_text().splitlines()
+  (tmp_path / "nocol.csv").write_text("\n".join([text[0].replace("steps,", "")] + text[1:]))
+  with pytest.raises(EpisodeSchemaError, match=r"nocol.csv: missing columns \['steps'\]"):
+    ep_io.read_csv(tmp_path / "nocol.csv")
+  row = text[2].split(",")
+  row[3] = "maybe"
+  (tmp_path / "bad.csv").write_text("\n".join(text[:2] + [",".join(row)]))
+  with pytest.raises(EpisodeSchemaError, match=r"bad.csv row 3: 'success'"):
+    ep_io.read_csv(tmp_path / "bad.csv")
+  ep_io.write_json(tmp_path / "e.json", _records(1))
+  doc = json.loads((tmp_path / "e.json").read_text())
+  doc["schema_version"] = 99
+  (tmp_path / "v.json").write_text(json.dumps(doc))
+  with pytest.raises(EpisodeSchemaError, match="schema_version 99"):
+    ep_io.read_json(tmp_path / "v.json")
+  doc["schema_version"] = ep_io.SCHEMA_VERSION
+  del doc["episodes"][0]["target"]
+  (tmp_path / "k.json").write_text(json.dumps(doc))
+  with pytest.raises(EpisodeSchemaError, match=r"episodes\[0\]: missing key 'target'"):
+    ep_io.read_json(tmp_path / "k.json")
+
+
+def test_registry_and_lazy_hook(monkeypatch, tmp_path):
+  built = {}
+
+  def loader(checkpoint, **options):
+    built.update(checkpoint=checkpoint, **options)
+    return policies.RandomPolicy(name="fake-octo")
+
+  mod = types.ModuleType("fake_octo_policy")
+  mod.load_fake = loader
+  monkeypatch.setitem(sys.modules, "fake_octo_policy", mod)
+  policies.register_lazy_loader("fake-octo", "fake_octo_policy:load_fake")
+  try:
+    p = policies.build_policy("fake-octo", "/ckpt", actions_per_chunk=2)
+    assert p.name == "fake-octo" and built == {"checkpoint": "/ckpt", "actions_per_chunk": 2}
+  finally:
+    policies.LAZY_LOADERS.pop("fake-octo", None)
+    policies._LOADERS.pop("fake-octo", None)
+  with pytest.raises(KeyError, match="unknown"):
+    policies.build_policy("nope")
+  policies.register_lazy_loader("missing-mod", "no_such_module_xyz:f")
+  try:
+    with pytest.raises(ImportError, match="needs module no_such_module_xyz"):
+      policies.build_policy("missing-mod")
+  finally:
+    policies.LAZY_LOADERS.pop("missing-mod")
+  assert {"random", "teacher", "octo", "octo-zero-shot"} <= set(policies.available_policies())
+  for step in (300, 100):
+    (tmp_path / "checkpoints" / str(step)).mkdir(parents=True)
+  (tmp_path / "checkpoints" / "tmp").mkdir()
+  assert [c["step"] for c in policies.list_checkpoints("random", tmp_path)] == [100, 300]
+
+
+# --- the end-to-end sweep (real env and renderer) ---------------------------------------------
+
+def make_tiny_teacher(path, seed=0):
+  """A randomly initialised SAC policy, saved through the teacher checkpoint API."""
+  from mjx_octo.teacher.checkpoint import NetworkSpec
+  from mjx_octo.teacher.policy import make_teacher, sac_networks, save_teacher
+  spec = NetworkSpec(obs_size=20, action_size=7, hidden_layer_sizes=(16, 16),
+                     normalize_observations=True)
+  params = sac_networks(spec).policy_network.init(jax.random.PRNGKey(seed))
+  teacher = make_teacher(params, {"mean": np.zeros(20, np.float32), "std": np.ones(20, np.float32)},
+                         spec)
+  save_teacher(path, teacher)
+  return path
+
+
+@pytest.fixture(scope="module")
+def real_stack():
+  pytest.importorskip("mjx_octo.envs", reason="FrankaReach not available yet")
+  pytest.importorskip("mjx_octo.teacher.policy")
+  pytest.importorskip("render.batch_renderer")
+
+
+# N = 2, 6 steps: the same compiled programs as test_closed_loop.py's real-env tests.
+COMMON = ["--seeds", "0,1", "--num-envs", "2", "--max-steps", "6", "--num-render-workers", "1",
+          "--no-progress"]
+
+
+def test_tiny_sweep_end_to_end(real_stack, tmp_path, capsys):
+  from train.eval import main
+  tdir = make_tiny_teacher(tmp_path / "teacher")
+  s_t = main(["--policy", "teacher", "--checkpoint", str(tdir), "--stochastic",
+              "--video-episodes", "2", "--out", str(tmp_path / "teacher_eval"), *COMMON])
+  s_r = main(["--policy", "random", "--video-episodes", "0", "--out", str(tmp_path / "rand_eval"),
+              *COMMON])
+  out = capsys.readouterr().out
+  assert out.rstrip().splitlines()[-1].startswith("| random")  # the markdown table comes last
+  for s, d in ((s_t, "teacher_eval"), (s_r, "rand_eval")):
+    root = tmp_path / d
+    for f in ("episodes.csv", "episodes.json", "summary.json", "results.md", "steps_hist.png",
+              "distance_scatter.png"):
+      assert (root / f).stat().st_size > 0, f
+    assert s["pooled"]["episodes"] == 4 and len(s["per_seed"]) == 2
+    assert 0.0 <= s["pooled"]["ci_low"] <= s["pooled"]["rate"] <= s["pooled"]["ci_high"] <= 1.0
+    recs = ep_io.read_csv(root / "episodes.csv")
+    assert [(r.seed, r.episode) for r in recs] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert json.loads((root / "summary.json").read_text())["name"] == s["name"]
+  assert s_t["name"] == "teacher-stoch" and s_t["info"]["params"] > 0
+  video = tmp_path / "teacher_eval" / s_t["files"]["video"]
+  assert video.suffix in (".mp4", ".gif") and video.stat().st_size > 1000
+  # Same seeds, same episodes, whatever the policy.
+  t_recs = ep_io.read_csv(tmp_path / "teacher_eval" / "episodes.csv")
+  r_recs = ep_io.read_csv(tmp_path / "rand_eval" / "episodes.csv")
+  assert [r.target for r in t_recs] == [r.target for r in r_recs]
+  assert [r.init_qpos for r in t_recs] == [r.init_qpos for r in r_recs]
+  assert t_recs[0].target != t_recs[2].target  # seed 0 and seed 1 differ
+  z = np.array([r.target for r in t_recs])[:, 2]
+  assert ((z >= 0.40 - 1e-6) & (z <= 0.75 + 1e-6)).all()  # the contract's target zone
+  # --tables-from combines earlier outputs into one headline table.
+  main(["--tables-from", str(tmp_path / "teacher_eval"), str(tmp_path / "rand_eval")])
+  table = capsys.readouterr().out
+  assert "teacher-stoch" in table and "| random" in table
+
+
+def test_training_curve(real_stack, tmp_path):
+  from train.eval import main
+  run = tmp_path / "run"
+  for step in (100, 200):
+    make_tiny_teacher(run / "checkpoints" / str(step), seed=step)
+  (run / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "loss": 1.0 / s})
+                                               for s in (50, 100, 150, 200)))
+  s = main(["--policy", "teacher", "--checkpoint", str(run), "--training-curve",
+            "--video-episodes", "0", "--out", str(tmp_path / "curve"), *COMMON])
+  assert [c["step"] for c in s["curve"]] == [100, 200]
+  assert [c["loss"] for c in s["curve"]] == [pytest.approx(0.01), pytest.approx(0.005)]
+  assert (tmp_path / "curve" / "success_curve.png").stat().st_size > 0
+  recs = ep_io.read_csv(tmp_path / "curve" / "episodes.csv")
+  assert sorted({r.checkpoint_step for r in recs}) == [100, 200] and len(recs) == 8

@@ -1,0 +1,163 @@
+"""Finetune checkpoints: an interrupted-then-resumed run equals an uninterrupted one (stopped
+in process, and killed with SIGTERM in a subprocess), NaN stops keep the last good checkpoint,
+and mismatched datasets / checkpoints fail with a clear message before any training."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from test_finetune_data import micro_model_preset, micro_run_args, write_tiny_dataset
+from mjx_octo.finetune import checkpointing as C
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+  root = tmp_path_factory.mktemp("ft_resume")
+  write_tiny_dataset(root / "data")
+  micro_model_preset(root / "micro.json")
+  return root
+
+
+def args(work, out, **over):
+  return micro_run_args(work, out=work / out, **{"compile-cache": work.parent / "ft_xla", **over})
+
+
+def params_at(run_dir: Path, step: int):
+  ck = C.Checkpointer(run_dir / "checkpoints", keep=100, async_save=False)
+  try:
+    return jax.tree.map(np.asarray, ck.restore_raw(step))
+  finally:
+    ck.close()
+
+
+def assert_same(a, b):
+  la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)
+  assert [p for p, _ in la] == [p for p, _ in lb]
+  for (p, x), (_, y) in zip(la, lb):
+    np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(p))
+
+
+@pytest.fixture(scope="module")
+def straight(work):
+  """The reference: 6 uninterrupted steps."""
+  from train import octo_ft
+  res = octo_ft.main(args(work, "straight", **{"num-steps": 6}))
+  assert res["status"] == "done" and res["steps"] == 6
+  return work / "straight"
+
+
+def test_stop_and_resume_equals_uninterrupted(work, straight):
+  from train import octo_ft
+  first = octo_ft.main(args(work, "resumed", **{"num-steps": 6, "stop-at-step": 3}))
+  assert first["status"] == "stopped" and first["steps"] == 3
+  assert C.Checkpointer(work / "resumed" / "checkpoints").latest_step() == 3
+  second = octo_ft.main(args(work, "resumed", **{"num-steps": 6}))
+  assert second["status"] == "done" and second["start_step"] == 3
+  assert_same(params_at(work / "resumed", 6), params_at(straight, 6))
+  # losses logged after the resume are those of the uninterrupted run
+  rows = lambda d: {r["step"]: r["loss"] for r in map(json.loads, (d / "metrics.jsonl").open())}
+  a, b = rows(straight), rows(work / "resumed")
+  assert sorted(b) == sorted(a) and all(a[s] == b[s] for s in a)
+  # the export is an octo-layout model with the action statistics
+  assert (straight / "export" / "config.json").exists()
+  stats = json.loads((straight / "export" / "dataset_statistics.json").read_text())
+  assert len(stats["action"]["mean"]) == 7 and len(stats["action"]["std"]) == 7
+
+
+def test_sigterm_saves_and_resumes(work, straight):
+  out = work / "sigterm"
+  env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
+  cmd = [sys.executable, "-m", "train.octo_ft", *args(work, "sigterm", **{"num-steps": 10_000,
+                                                                          "checkpoint-every": 1000})]
+  proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True)
+  try:
+    deadline = time.time() + 180
+    metrics = out / "metrics.jsonl"
+    while time.time() < deadline and proc.poll() is None:
+      if metrics.exists() and len(metrics.read_text().splitlines()) >= 2:
+        break
+      time.sleep(0.2)
+    assert proc.poll() is None, proc.stdout.read()
+    proc.send_signal(signal.SIGTERM)
+    log, _ = proc.communicate(timeout=120)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+  assert proc.returncode == 0, log
+  res = json.loads((out / "results.json").read_text())
+  assert res["status"] == "interrupted", log
+  s = res["steps"]
+  assert 2 <= s < 10_000 and C.Checkpointer(out / "checkpoints").latest_step() == s
+  assert "SIGTERM" in log
+  if s < 6:  # resume the killed run to the reference's 6 steps: same params
+    from train import octo_ft
+    octo_ft.main(args(work, "sigterm", **{"num-steps": 6, "checkpoint-every": 1000}))
+    assert_same(params_at(out, 6), params_at(straight, 6))
+
+
+def test_nonfinite_loss_stops_and_keeps_last_good_checkpoint(work, monkeypatch):
+  from mjx_octo.finetune import data as data_lib
+  from train import octo_ft
+  first = octo_ft.main(args(work, "nan", **{"num-steps": 40, "stop-at-step": 2}))
+  assert first["status"] == "stopped"
+  real = data_lib.normalize_actions
+
+  def poisoned(actions, mean, std):  # a NaN label in the last frames: hit a few steps later
+    out = real(actions, mean, std)
+    out[-3:] = np.nan
+    return out
+
+  monkeypatch.setattr(data_lib, "normalize_actions", poisoned)
+  res = octo_ft.main(args(work, "nan", **{"num-steps": 40, "checkpoint-every": 1}))
+  assert res["status"] == "diverged", res
+  bad = int(res["error"].split("at step ")[1].split()[0])
+  assert "non-finite loss" in res["error"] and 2 < bad <= 40
+  ck = C.Checkpointer(work / "nan" / "checkpoints")
+  assert res["last_checkpoint"] == ck.latest_step() == bad - 1  # every good step was saved
+  assert f"checkpoints/{bad - 1}" in res["error"]
+  assert not (work / "nan" / "export").exists()
+
+
+def test_mismatched_inputs_fail_before_training(work, straight, tmp_path):
+  import json as _json
+  from train import octo_ft
+  # a model preset whose head is not 7-dim: the dataset/model check names both
+  preset6 = _json.loads((work / "micro.json").read_text())
+  preset6["model"]["heads"]["action"]["kwargs"]["action_dim"] = 6
+  (tmp_path / "micro6.json").write_text(_json.dumps(preset6))
+  with pytest.raises(SystemExit, match="action_dim 6 but the dataset's actions are 7-dim"):
+    octo_ft.main(args(work, tmp_path / "o1", model=tmp_path / "micro6.json"))
+  assert not (tmp_path / "o1" / "metrics.jsonl").exists()
+  # resuming a checkpoint trained on other camera sizes, or another action chunk
+  write_tiny_dataset(tmp_path / "d16", size=16)
+  with pytest.raises(SystemExit, match=r"checkpoints/6: checkpoint has image_shapes"):
+    octo_ft.main(args(work, "straight", dataset=tmp_path / "d16", **{"num-steps": 8}))
+  with pytest.raises(SystemExit, match="checkpoint has action_horizon=4 but this run has 2"):
+    octo_ft.main(args(work, "straight", **{"num-steps": 8, "action-horizon": 2}))
+  with pytest.raises(C.CheckpointMismatch, match="action_dim=7"):
+    C.check_meta({"action_dim": 7}, {"action_dim": 6}, "ckpt")
+  # a pretrained checkpoint whose cameras do not match the dataset's
+  with pytest.raises(SystemExit, match="example_batch.msgpack"):
+    octo_ft.main(args(work, tmp_path / "o2", dataset=tmp_path / "d16",
+                      pretrained=straight / "export"))
+  # a dataset without the camera the model reads
+  with pytest.raises(SystemExit, match="--cameras wants .wrist2."):
+    octo_ft.main(args(work, tmp_path / "o3", cameras=["primary", "wrist2"]))
+  # a full --out with --no-resume
+  with pytest.raises(SystemExit, match="already holds checkpoints"):
+    octo_ft.main(args(work, "straight", **{"no-resume": True}))
+  assert sorted(p.name for p in (straight / "checkpoints").iterdir() if p.name.isdigit()) == \
+      ["2", "4", "6"]  # nothing was trained or overwritten

@@ -1,0 +1,125 @@
+"""Batch renderer: shapes, visible target, wrist view growth, worker/split invariance, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from render import BatchRenderer
+
+HOME = np.array([0, 0, 0, -1.5708, 0, 1.5708, -0.7853])
+PANDA_XML = Path(__file__).resolve().parents[1] / "mjx_octo" / "assets" / "panda.xml"
+
+
+def panda_model() -> mujoco.MjModel:
+  try:
+    from mjx_octo.envs.panda_model import load_mj_model
+  except ImportError:
+    return mujoco.MjModel.from_xml_path(str(PANDA_XML))
+  return load_mj_model()
+
+
+def green_pixels(img: np.ndarray) -> np.ndarray:
+  """Count of target-green pixels per image (the target sphere is the only green thing)."""
+  x = img.astype(np.int16)
+  r, g, b = x[..., 0], x[..., 1], x[..., 2]
+  return ((g > r + 40) & (g > b + 40)).sum(axis=(-1, -2))
+
+
+def random_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+  rng = np.random.default_rng(seed)
+  qpos = HOME + rng.uniform(-0.4, 0.4, (n, 7))
+  target = np.c_[rng.uniform(0.35, 0.65, n), rng.uniform(-0.25, 0.25, n), rng.uniform(0.15, 0.5, n)]
+  return qpos, target
+
+
+def wrist_axis_targets(model: mujoco.MjModel, dists) -> np.ndarray:
+  """Targets on the wrist camera's optical axis at ``dists`` metres (the hand closing in)."""
+  data = mujoco.MjData(model)
+  data.qpos[:7] = HOME
+  mujoco.mj_forward(model, data)
+  cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "wrist")
+  forward = -data.cam_xmat[cam].reshape(3, 3)[:, 2]  # cameras look along their -z
+  return np.array([data.cam_xpos[cam] + d * forward for d in dists])
+
+
+@pytest.fixture(scope="module")
+def model() -> mujoco.MjModel:
+  return panda_model()
+
+
+@pytest.fixture(scope="module")
+def pool(model):
+  with BatchRenderer(num_workers=2, model_xml=model) as r:
+    yield r
+
+
+def test_shapes_and_visible_target(pool):
+  qpos, target = random_states(6)
+  over, wrist = pool.render(qpos, target)
+  assert over.shape == (6, 256, 256, 3) and over.dtype == np.uint8
+  assert wrist.shape == (6, 128, 128, 3) and wrist.dtype == np.uint8
+  assert over.std() > 10 and wrist.std() > 5, "blank images"
+  assert (green_pixels(over) > 20).all(), "target sphere not visible in the overhead view"
+  moved, _ = pool.render(qpos, target + [0, 0.1, 0])
+  assert not np.array_equal(moved, over)
+
+
+def test_target_grows_in_wrist_view_as_hand_approaches(pool, model):
+  dists = [0.6, 0.35, 0.2, 0.12]
+  targets = wrist_axis_targets(model, dists)
+  _, wrist = pool.render(np.tile(HOME, (len(dists), 1)), targets)
+  counts = green_pixels(wrist)
+  assert counts[0] > 0 and np.all(np.diff(counts) > 0), counts
+
+
+def test_same_pixels_whatever_workers_and_split(pool, model):
+  qpos, target = random_states(7, seed=1)
+  ref_o, ref_w = pool.render(qpos, target)
+  with BatchRenderer(num_workers=1, model_xml=model, max_chunk=2) as one:
+    parts = [one.render(qpos[s:e], target[s:e]) for s, e in ((0, 1), (1, 4), (4, 7))]
+  np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), ref_o)
+  np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), ref_w)
+
+
+def test_render_into_memmap_and_bad_inputs(pool, tmp_path):
+  qpos, target = random_states(3, seed=2)
+  o = np.lib.format.open_memmap(tmp_path / "o.npy", mode="w+", dtype=np.uint8, shape=(3, 256, 256, 3))
+  w = np.lib.format.open_memmap(tmp_path / "w.npy", mode="w+", dtype=np.uint8, shape=(3, 128, 128, 3))
+  seen = []
+  pool.render(qpos, target, out=(o, w), progress=seen.append)
+  assert sum(seen) == 3
+  ref_o, ref_w = pool.render(qpos, target)
+  np.testing.assert_array_equal(o, ref_o)
+  np.testing.assert_array_equal(w, ref_w)
+  paths = [tmp_path / "fo.npy", tmp_path / "fw.npy"]
+  for p, s in zip(paths, (256, 128)):
+    np.lib.format.open_memmap(p, mode="w+", dtype=np.uint8, shape=(3, s, s, 3))
+  pool.render_to_npy(qpos, target, paths)  # the workers write the files themselves
+  np.testing.assert_array_equal(np.load(paths[0]), ref_o)
+  np.testing.assert_array_equal(np.load(paths[1]), ref_w)
+  with pytest.raises(ValueError, match="fo.npy must hold"):
+    pool.render_to_npy(qpos[:2], target[:2], paths)
+  assert pool.render(qpos[:0], target[:0])[0].shape == (0, 256, 256, 3)
+  with pytest.raises(ValueError, match="target must be"):
+    pool.render(qpos, target[:2])
+  with pytest.raises(ValueError, match=r"qpos must be \(B, k<="):
+    pool.render(np.zeros((3, 9)), target)
+  with pytest.raises(ValueError, match="out array"):
+    pool.render(qpos, target, out=(w, o))
+  with pytest.raises(ValueError, match="--gl-backend"):
+    BatchRenderer(backend="vulkan", model_xml="<mujoco/>")
+
+
+def test_dead_worker_is_a_clear_error(model):
+  qpos, target = random_states(2)
+  with BatchRenderer(num_workers=1, model_xml=model) as r:
+    r._procs[0].kill()
+    r._procs[0].join()
+    with pytest.raises(RuntimeError, match=r"render worker 0 \(pid \d+\) died"):
+      r.render(qpos, target)
+    with pytest.raises(RuntimeError, match="renderer is closed"):
+      r.render(qpos, target)

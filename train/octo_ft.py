@@ -1,0 +1,556 @@
+"""Finetune Octo on a demo dataset and evaluate it closed loop: ``python -m train.octo_ft``.
+
+  python -m train.octo_ft --dataset data/demos --num-envs 16           # seed recipe, from scratch
+  python -m train.octo_ft --pretrained ~/octo-small-1.5 --num-envs 256  # backbone in, head swapped
+  python -m train.octo_ft --preset ft_octo_recipe --model octo_base     # Octo's optimiser recipe
+  python -m train.octo_ft --preset ft_cpu --dataset data/demos_cpu      # tiny, on CPU
+
+Everything is checked before training: the dataset against the model (action dim,
+cameras and their shapes), a ``--pretrained`` checkpoint's cameras, and a checkpoint
+in ``--out`` being resumed. Rerunning the same command resumes from ``--out``.
+
+Outputs (``--out``): ``config.json`` (this run), ``model/`` (model config, example
+batch, action statistics), ``checkpoints/<step>`` (orbax train states),
+``metrics.jsonl``, ``tb/`` (TensorBoard: loss, lr, grad_norm, steps_per_s,
+eval_success), ``eval/step_<n>.json`` (closed-loop results with every episode),
+``export/`` (the final model in the octo layout, loadable by ``OctoModel.load_pretrained``
+and ``train.eval --policy octo``), ``episodes.mp4`` and ``results.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_octo.config import cli, to_dict, write_json
+from mjx_octo.finetune import checkpointing as ckpt_lib
+from mjx_octo.finetune import data as data_lib
+from mjx_octo.finetune import parallel
+from mjx_octo.finetune.config import FinetuneConfig
+from mjx_octo.finetune.optim import count_params, make_optimizer, merge_frozen, split_frozen
+from mjx_octo.finetune.state import TrainState, create_state, step_keys
+from mjx_octo.finetune.step import compute_dtype, jit_step, make_train_step, scan_steps
+
+log = logging.getLogger("octo_ft")
+ENV_ACTION_DIM = 7
+
+
+class InputMismatch(ValueError):
+  """The dataset, model preset, pretrained checkpoint or resumed checkpoint do not fit."""
+
+
+class Diverged(RuntimeError):
+  """A non-finite loss: the run stops and keeps its last good checkpoint."""
+
+
+# ------------------------------------------------------------------ model and inputs
+
+
+def _tokenizer_cameras(model_config: Mapping[str, Any]) -> dict[str, list[str]]:
+  """{tokenizer: [image keys it reads]} for the ImageTokenizers of a model config."""
+  out = {}
+  for name, spec in model_config["observation_tokenizers"].items():
+    if spec.get("name") == "ImageTokenizer":
+      out[name] = [k for k in spec.get("kwargs", {}).get("obs_stack_keys", ())]
+  return out
+
+
+def model_config_for(cfg: FinetuneConfig, base: Mapping[str, Any], arrays: data_lib.DemoArrays,
+                     where: str) -> dict[str, Any]:
+  """``base`` (a preset or a pretrained config) fitted to this run: cameras, sizes, window, head."""
+  config = copy.deepcopy(dict(base))
+  model = config["model"]
+  cams = {f"image_{c}" for c in cfg.cameras}
+  kept = {}
+  for name, spec in model["observation_tokenizers"].items():
+    keys = _tokenizer_cameras({"observation_tokenizers": {name: spec}}).get(name)
+    if keys is None or any(k in cams for k in keys):
+      kept[name] = spec
+    else:
+      log.info("model: dropping observation tokenizer %r (%s not in --cameras)", name, keys)
+  model["observation_tokenizers"] = kept
+  read = {k for keys in _tokenizer_cameras(model).values() for k in keys}
+  missing = sorted(read - set(arrays.images))
+  if missing:
+    raise InputMismatch(f"{where}: the model reads {missing}, which --cameras {list(cfg.cameras)} "
+                        f"or the dataset do not provide (dataset gives {sorted(arrays.images)})")
+  unused = sorted(set(arrays.images) - read)
+  if unused:
+    raise InputMismatch(f"{where}: no image tokenizer reads {unused}; drop them from --cameras")
+  head = model["heads"]["action"]
+  kw = dict(head.get("kwargs", {}))
+  if kw.get("action_dim", ENV_ACTION_DIM) != arrays.action_dim:
+    raise InputMismatch(
+        f"{where}: the action head has action_dim {kw.get('action_dim')} but the dataset's "
+        f"actions are {arrays.action_dim}-dim (action.npy {tuple(arrays.actions.shape)})")
+  kw["action_horizon"] = cfg.action_horizon
+  head["kwargs"] = kw
+  if cfg.window > int(model.get("max_horizon", 10)):
+    raise InputMismatch(f"{where}: --window {cfg.window} exceeds the model's max_horizon "
+                        f"{model.get('max_horizon')}")
+  config["window_size"] = cfg.window
+  sizes = {k[len("image_"):]: list(v[:2]) for k, v in arrays.image_shapes().items()}
+  config.setdefault("dataset_kwargs", {}).setdefault("frame_transform_kwargs", {})[
+      "resize_size"] = sizes
+  config["finetune"] = {"instruction": cfg.instruction, "cameras": list(cfg.cameras),
+                        "model": cfg.model if not cfg.pretrained else None,
+                        "pretrained": cfg.pretrained, "dataset": str(cfg.dataset)}
+  return config
+
+
+def check_dataset(arrays: data_lib.DemoArrays, cfg: FinetuneConfig, where: str) -> None:
+  if arrays.action_dim != ENV_ACTION_DIM and cfg.num_envs > 0:
+    raise InputMismatch(f"{where}: actions are {arrays.action_dim}-dim but the FrankaReach env "
+                        f"takes {ENV_ACTION_DIM} joint deltas (closed-loop eval needs them)")
+  for k, shape in arrays.image_shapes().items():
+    if len(shape) != 3 or shape[-1] != 3:
+      raise InputMismatch(f"{where}: {k} frames are {shape}, expected (H, W, 3)")
+
+
+def check_pretrained_cameras(pre_batch: Mapping[str, Any], arrays: data_lib.DemoArrays,
+                             where: str) -> None:
+  """A pretrained model's image sizes fix its token counts: the dataset must match them."""
+  obs = pre_batch["observation"]
+  for k, shape in arrays.image_shapes().items():
+    if k in obs and tuple(np.shape(obs[k])[2:]) != tuple(shape):
+      raise InputMismatch(f"{where}: {k} is {tuple(np.shape(obs[k])[2:])} in the checkpoint's "
+                          f"example_batch.msgpack but {tuple(shape)} in the dataset; render the "
+                          f"dataset at the checkpoint's sizes")
+
+
+def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
+                statistics: Mapping[str, Any]) -> tuple[Any, str]:
+  """(OctoModel, how it was initialised). Shapes are checked before anything is built."""
+  from mjx_octo.octo import OctoModel, load_config, make_example_batch, swap_head
+  from mjx_octo.octo import checkpoint as octo_ckpt
+
+  rng = jax.random.PRNGKey(cfg.seed)
+  if cfg.pretrained:
+    where = f"--pretrained {cfg.pretrained}"
+    pre_config = octo_ckpt.read_config(cfg.pretrained)
+    pre_batch = octo_ckpt.read_example_batch(cfg.pretrained)
+    check_pretrained_cameras(pre_batch, arrays, where)
+    config = model_config_for(cfg, pre_config, arrays, where)
+    batch = make_example_batch(config, window_size=cfg.window)
+    model, report = swap_head(cfg.pretrained, config, batch, reinit=("heads_action/*",), rng=rng,
+                              dataset_statistics=dict(statistics), dtype=dtype)
+    how = (f"--pretrained {cfg.pretrained}: backbone loaded, action head swapped "
+           f"(horizon {cfg.action_horizon}, dim {arrays.action_dim}); {report.summary()}")
+    return model, how
+  where = f"--model {cfg.model}"
+  config = model_config_for(cfg, load_config(cfg.model), arrays, where)
+  batch = make_example_batch(config, window_size=cfg.window)
+  model = OctoModel.from_config(config, batch, text_processor="config", rng=rng,
+                                dataset_statistics=dict(statistics), dtype=dtype)
+  return model, f"no pretrained weights: training from scratch ({cfg.model})"
+
+
+def frozen_fingerprint(frozen: Any) -> list[float]:
+  """Sum of squares per frozen leaf: resuming must see the very same frozen params."""
+  leaves = jax.tree.leaves(frozen)
+  return [float(jnp.sum(jnp.square(jnp.asarray(x, jnp.float32)))) for x in leaves]
+
+
+def run_meta(cfg: FinetuneConfig, arrays: data_lib.DemoArrays) -> dict[str, Any]:
+  """What a checkpoint records about its run (``check_meta`` compares it on resume)."""
+  return {"action_dim": arrays.action_dim, "action_horizon": cfg.action_horizon,
+          "window": cfg.window, "cameras": list(cfg.cameras),
+          "image_shapes": {k: list(v) for k, v in arrays.image_shapes().items()},
+          "model": cfg.pretrained or cfg.model, "seed": cfg.seed, "batch_size": cfg.batch_size,
+          "num_frames": arrays.num_frames, "dataset": str(cfg.dataset),
+          "optim": dataclasses.asdict(cfg.optim)}
+
+
+# ------------------------------------------------------------------ eval
+
+
+class Evaluator:
+  """Closed-loop eval of the current params; one renderer and one compiled policy per run."""
+
+  def __init__(self, cfg: FinetuneConfig, model: Any, tasks: Any, mean: np.ndarray,
+               std: np.ndarray, image_shapes: Mapping[str, Sequence[int]], out: Path, tb: Any):
+    self.cfg, self.model, self.tasks, self.mean, self.std = cfg, model, tasks, mean, std
+    self.image_shapes = image_shapes
+    self.out, self.tb = out, tb
+    self._renderer = None
+    self.history: list[dict[str, Any]] = []
+
+  def renderer(self):
+    if self._renderer is None:
+      from render.batch_renderer import BatchRenderer
+      backend = self.cfg.gl_backend or os.environ.get("MUJOCO_GL") or (
+          "egl" if jax.default_backend() == "gpu" else "osmesa")
+      p = self.image_shapes.get("image_primary", (256,))[0]
+      w = self.image_shapes.get("image_wrist", (128,))[0]
+      self._renderer = BatchRenderer(num_workers=self.cfg.render_workers, backend=backend,
+                                     overhead_size=int(p), wrist_size=int(w))
+    return self._renderer
+
+  def __call__(self, params: Any, step: int, final: bool) -> dict[str, Any]:
+    from mjx_octo.evaluation.closed_loop import run_closed_loop
+    from mjx_octo.finetune.policy import policy_from_model
+
+    cfg = self.cfg
+    if parallel_size(params) > 1:  # the policy runs on one device
+      params = jax.device_put(params, jax.local_devices()[0])
+    policy = policy_from_model(self.model, params, actions_per_chunk=cfg.actions_per_chunk,
+                               tasks=self.tasks, stats=(self.mean, self.std), name="octo",
+                               info={"training": f"finetuned {step} steps"})
+    t0 = time.perf_counter()
+    res = run_closed_loop(policy, cfg.num_envs, cfg.eval_seed, renderer=self.renderer(),
+                          max_steps=cfg.eval_max_steps, progress=False, checkpoint_step=step)
+    summary = res.summary()
+    episodes = [{"episode": r.episode, "start_distance": r.start_distance,
+                 "result": "SUCCESS" if r.success else "TIMEOUT", "steps": r.steps,
+                 "final_distance": r.final_distance, "min_distance": r.min_distance}
+                for r in res.records()]
+    doc = {"step": step, "final": final, "summary": summary, "episodes": episodes,
+           "wall_s": time.perf_counter() - t0}
+    if jax.process_index() == 0:
+      write_json(self.out / "eval" / f"step_{step:07d}.json", doc)
+      if self.tb is not None:
+        self.tb.add_scalar("eval_success", float(summary["success_rate"]), step)
+      if final and cfg.video_episodes > 0:
+        from mjx_octo.evaluation import video
+        path, _ = video.write_episodes_video(self.out / "episodes.mp4", [res], self.renderer(),
+                                             k=cfg.video_episodes)
+        doc["video"] = str(path)
+    rate = summary["success_rate"]
+    log.info("eval @ step %d: success %.1f%% (%d/%d), mean steps to success %s, %.1fs", step,
+             100 * rate, int(res.success.sum()), res.num_envs,
+             "—" if summary.get("mean_steps") is None else f"{summary['mean_steps']:.1f}",
+             doc["wall_s"])
+    self.history.append({"step": step, **{k: summary.get(k) for k in (
+        "success_rate", "ci_low", "ci_high", "mean_steps", "median_steps", "episodes_per_s")}})
+    return doc
+
+  def close(self) -> None:
+    if self._renderer is not None:
+      self._renderer.close()
+      self._renderer = None
+
+
+def parallel_size(tree: Any) -> int:
+  leaves = jax.tree.leaves(tree)
+  return len(leaves[0].sharding.device_set) if leaves and hasattr(leaves[0], "sharding") else 1
+
+
+# ------------------------------------------------------------------ the run
+
+
+def _setup_logging() -> None:
+  if not logging.getLogger().handlers:
+    logging.basicConfig(level=logging.INFO, format="[%(name)s] %(message)s", stream=sys.stdout)
+  for noisy in ("absl", "jax._src.xla_bridge", "orbax", "jax._src.dispatch"):
+    logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def enable_compile_cache(path: str) -> None:
+  """Persistent XLA cache: a rerun (or a resume) skips the model's compiles."""
+  jax.config.update("jax_compilation_cache_dir", str(Path(path).expanduser()))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def run(cfg: FinetuneConfig) -> dict[str, Any]:
+  """Train (or resume), checkpoint, evaluate, export; returns what results.json holds."""
+  from mjx_octo.dataset import load_dataset
+
+  _setup_logging()
+  t_start = time.perf_counter()
+  cfg.validate()
+  if cfg.compile_cache:
+    enable_compile_cache(cfg.compile_cache)
+  parallel.maybe_initialize_distributed()
+  mesh = parallel.make_mesh()
+  per_device = parallel.check_batch_size(cfg.batch_size, mesh)
+  out = Path(cfg.out)
+  main = jax.process_index() == 0
+
+  # ---- inputs, all checked before anything heavy
+  ds = load_dataset(cfg.dataset, verify="fast")
+  try:
+    arrays = data_lib.from_dataset(ds, cfg.cameras)
+  except ValueError as e:
+    raise InputMismatch(str(e)) from e
+  check_dataset(arrays, cfg, str(ds.path))
+  meta = run_meta(cfg, arrays)
+  ck = ckpt_lib.Checkpointer(out / "checkpoints", keep=cfg.keep)
+  resume_step = ck.latest_step()
+  if resume_step is not None:
+    where = str(ck.directory / str(resume_step))
+    if not cfg.resume:
+      raise InputMismatch(f"{where}: --out {out} already holds checkpoints (up to step "
+                          f"{resume_step}); resume (the default) or pick another --out")
+    for note in ckpt_lib.check_meta(ck.restore_meta(resume_step), meta, where):
+      log.warning("resume: %s", note)
+  stats = ckpt_lib.dataset_statistics(arrays.action_stats, arrays.num_frames,
+                                      len(arrays.episode_starts))
+  mean = np.asarray(arrays.action_stats["mean"], np.float32)
+  std = np.asarray(arrays.action_stats["std"], np.float32)
+
+  dtype = compute_dtype(cfg.bf16)
+  model, how = build_model(cfg, arrays, dtype, stats)
+  log.info("%s", how)
+  frozen_keys = tuple(cfg.optim.frozen_keys)
+  counts = count_params(model.params, frozen_keys)
+  log.info("params: %s trainable, %s frozen (%s); compute %s; %d device(s), %d per device",
+           f"{counts['trainable']:,}", f"{counts['frozen']:,}", ", ".join(frozen_keys),
+           jnp.dtype(dtype).name, mesh.size, per_device)
+
+  # ---- state
+  rep = parallel.replicated(mesh)
+  tx, schedule = make_optimizer(cfg.optim, cfg.num_steps, frozen_keys)
+  params = jax.device_put(model.params, rep)
+  _, frozen = split_frozen(params, frozen_keys)
+  meta["frozen_fingerprint"] = frozen_fingerprint(frozen)
+  state = jax.jit(lambda p: create_state(p, tx, cfg.seed), out_shardings=rep)(params)
+  start = 0
+  if resume_step is not None:
+    slim = ck.restore_state(resume_step, slim_state(state, frozen_keys))
+    saved = ck.restore_meta(resume_step)
+    if saved.get("frozen_fingerprint") is not None and not np.allclose(
+        saved["frozen_fingerprint"], meta["frozen_fingerprint"], rtol=1e-6):
+      raise InputMismatch(f"{ck.directory / str(resume_step)}: the frozen params (T5) differ from "
+                          "the ones this checkpoint was trained with (another --pretrained or "
+                          "--seed?)")
+    state = slim.replace(params=merge_frozen(slim.params, frozen))
+    start = int(jax.device_get(state.step))
+    log.info("resumed from %s at step %d", ck.directory / str(resume_step), start)
+  del params
+
+  # ---- data
+  want = cfg.data_on_device
+  fits, why = data_lib.images_fit_on_device(arrays.image_bytes(), cfg.device_memory_fraction)
+  on_device = want == "yes" or (want == "auto" and fits)
+  log.info("data: %d frames, %d episodes; %s -> %s", arrays.num_frames,
+           len(arrays.episode_starts), why,
+           "images on device" if on_device else "host prefetch")
+  data = data_lib.place_data(arrays, mean, std, rep, on_device)
+  from mjx_octo.finetune.policy import make_tasks
+  tasks_host = make_tasks(model, cfg.instruction)
+  tasks = jax.device_put(tasks_host, rep)
+
+  # ---- step programs
+  train_step = make_train_step(model.module, tx, schedule, batch_size=cfg.batch_size,
+                               window=cfg.window, horizon=cfg.action_horizon, augment=cfg.augment,
+                               mesh=mesh, frozen_keys=frozen_keys)
+  single = jit_step(train_step, mesh)
+  k = cfg.steps_per_call
+  multi = jit_step(scan_steps(train_step, k), mesh) if k > 1 else None
+  prefetch = None
+  if not on_device:
+    sample = jax.jit(lambda rng, s: data_lib.sample_window_index(
+        step_keys(rng, s)[0], data.index, cfg.batch_size, cfg.window, cfg.action_horizon))
+    rng0 = state.rng
+    prefetch = data_lib.HostPrefetcher(
+        arrays.images, lambda s: sample(rng0, s),
+        lambda x: parallel.put_batch(x, mesh, leading=1), depth=cfg.prefetch)
+
+  # ---- outputs
+  tb = None
+  if main:
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", to_dict(cfg))
+    from mjx_octo.octo import checkpoint as octo_ckpt
+    octo_ckpt.write_metadata(out / "model", model.config, model.example_batch, stats)
+    from tensorboardX import SummaryWriter
+    tb = SummaryWriter(str(out / "tb"))
+  evaluator = Evaluator(cfg, model, tasks_host, mean, std, arrays.image_shapes(), out, tb) \
+      if cfg.num_envs > 0 else None
+
+  result: dict[str, Any] = {"status": "running", "init": how, "start_step": start,
+                            "num_steps": cfg.num_steps, "devices": mesh.size,
+                            "compute_dtype": jnp.dtype(dtype).name,
+                            "data": "device" if on_device else "host-prefetch",
+                            "device": jax.devices()[0].device_kind}
+  try:
+    state, train_info = train_loop(cfg, state, single, multi, data, tasks, prefetch, ck, meta,
+                                   start, tb, out, evaluator, main, frozen_keys)
+    result.update(train_info)
+    step = int(jax.device_get(state.step))
+    if result["status"] == "done":
+      ck.save(step, slim_state(state, frozen_keys), meta)
+      ck.wait()
+      if main:
+        model.config["finetune"]["steps"] = step
+        ckpt_lib.export_pretrained(model, state.params, step, out / "export", stats)
+        result["export"] = str(out / "export")
+        log.info("exported %s (octo layout, with dataset_statistics)", out / "export")
+      if evaluator is not None:
+        final = evaluator(state.params, step, final=True)
+        result["final_eval"] = final["summary"]
+        result["video"] = final.get("video")
+    if evaluator is not None:
+      result["evals"] = evaluator.history
+  except Diverged as e:
+    result.update(status="diverged", error=str(e), last_checkpoint=ck.latest_step())
+    log.error("%s", e)
+  finally:
+    if prefetch is not None:
+      prefetch.close()
+    if evaluator is not None:
+      evaluator.close()
+    ck.close()
+    if tb is not None:
+      tb.close()
+  result["total_s"] = time.perf_counter() - t_start
+  if main:
+    write_json(out / "results.json", result)
+  return result
+
+
+def slim_state(state: TrainState, frozen_keys: tuple[str, ...]) -> TrainState:
+  """The state without frozen params: they never change, and T5 alone is 440 MB.
+
+  Where the step donates its input, the saved arrays are copies: an async save must
+  not read buffers the next step reuses.
+  """
+  trainable, _ = split_frozen(state.params, frozen_keys)
+  slim = state.replace(params=trainable)
+  if jax.default_backend() != "cpu":
+    slim = jax.tree.map(jnp.copy, slim)
+  return slim
+
+
+def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, tasks, prefetch,
+               ck: ckpt_lib.Checkpointer, meta: dict, start: int, tb, out: Path, evaluator,
+               main: bool, frozen_keys: tuple[str, ...]) -> tuple[TrainState, dict[str, Any]]:
+  from tqdm.auto import tqdm
+
+  k = cfg.steps_per_call
+  stop_at = cfg.num_steps if cfg.stop_at_step <= 0 else min(cfg.num_steps, cfg.stop_at_step)
+  bounds = [cfg.log_every, cfg.checkpoint_every, cfg.eval_every, stop_at]
+  chunks = list(data_lib.iter_steps(start, stop_at, k, bounds))
+  if prefetch is not None:
+    for c in chunks[:cfg.prefetch]:
+      prefetch.schedule(*c)
+  pending: list[tuple[int, int, Any]] = []  # dispatched, not yet checked
+  acc = {"loss": 0.0, "grad_norm": 0.0, "n": 0}
+  last = {"loss": None, "lr": None, "grad_norm": None}
+  metrics_f = open(out / "metrics.jsonl", "a") if main else None
+  t_log, steps_log, paused = time.perf_counter(), 0, 0.0
+  train_s, t_train0 = 0.0, time.perf_counter()
+  status = "done"
+
+  def resolve(keep_last: bool) -> None:
+    """Fetch and check the metrics of dispatched calls (all but the newest if keep_last)."""
+    nonlocal pending
+    todo, pending = (pending[:-1], pending[-1:]) if keep_last else (pending, [])
+    for first, n, m in todo:
+      host = jax.device_get(m)
+      loss = np.atleast_1d(np.asarray(host["loss"], np.float64))
+      gn = np.atleast_1d(np.asarray(host["grad_norm"], np.float64))
+      bad = np.flatnonzero(~(np.isfinite(loss) & np.isfinite(gn)))
+      if bad.size:
+        s = first + int(bad[0]) + 1  # 1-based: the step whose update it would have been
+        good = ck.latest_step()
+        raise Diverged(f"non-finite loss/grad norm at step {s} (loss {loss[bad[0]]}, grad norm "
+                       f"{gn[bad[0]]}): stopping; the last good checkpoint is "
+                       f"{'none' if good is None else ck.directory / str(good)}")
+      acc["loss"] += float(loss.sum())
+      acc["grad_norm"] += float(gn.sum())
+      acc["n"] += loss.size
+      last.update(loss=float(loss[-1]), grad_norm=float(gn[-1]),
+                  lr=float(np.atleast_1d(host["lr"])[-1]))
+
+  bar = tqdm(total=stop_at, initial=start, desc="finetune", unit="step", disable=not main,
+             dynamic_ncols=True)
+  sigs = ckpt_lib.StopSignals()
+  try:
+    with sigs:
+      for i, (first, n) in enumerate(chunks):
+        if prefetch is not None:
+          imgs = prefetch.get()
+          if i + cfg.prefetch < len(chunks):
+            prefetch.schedule(*chunks[i + cfg.prefetch])
+        else:
+          imgs = None
+        if n == k and multi is not None:
+          state, m = multi(state, data, tasks, imgs)
+          pending.append((first, n, m))
+        else:
+          for j in range(n):
+            state, m = single(state, data, tasks,
+                              None if imgs is None else {c: v[j] for c, v in imgs.items()})
+            pending.append((first + j, 1, m))
+        resolve(keep_last=True)
+        step = first + n
+        bar.update(n)
+        steps_log += n
+        stopping = sigs.requested is not None or step >= stop_at
+        if step % cfg.log_every == 0 or stopping:
+          resolve(keep_last=False)
+          now = time.perf_counter()
+          sps = steps_log / max(now - t_log - paused, 1e-9)
+          row = {"step": step, "loss": acc["loss"] / max(acc["n"], 1),
+                 "grad_norm": acc["grad_norm"] / max(acc["n"], 1), "lr": last["lr"],
+                 "steps_per_s": sps}
+          if main:
+            for key in ("loss", "lr", "grad_norm", "steps_per_s"):
+              tb.add_scalar(key, row[key], step)
+            metrics_f.write(json.dumps(row) + "\n")
+            metrics_f.flush()
+          bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}")
+          acc.update(loss=0.0, grad_norm=0.0, n=0)
+          t_log, steps_log, paused = now, 0, 0.0
+        if step % cfg.checkpoint_every == 0 or stopping:
+          resolve(keep_last=False)
+          t0 = time.perf_counter()
+          ck.save(step, slim_state(state, frozen_keys), meta)
+          paused += time.perf_counter() - t0
+        if evaluator is not None and cfg.eval_every and step % cfg.eval_every == 0 \
+            and step < cfg.num_steps and not stopping:
+          resolve(keep_last=False)
+          t0 = time.perf_counter()
+          evaluator(state.params, step, final=False)
+          dt = time.perf_counter() - t0
+          paused += dt
+          train_s -= dt
+        if stopping:
+          if sigs.requested is not None:
+            status = "interrupted"
+            log.warning("%s: checkpoint saved at step %d; rerun the same command to resume",
+                        sigs.requested, step)
+          elif step < cfg.num_steps:
+            status = "stopped"
+            log.info("--stop-at-step %d: checkpoint saved; rerun without it to resume", step)
+          break
+      resolve(keep_last=False)
+      ck.wait()
+  finally:
+    bar.close()
+    if metrics_f is not None:
+      metrics_f.close()
+  train_s += time.perf_counter() - t_train0
+  done_steps = int(jax.device_get(state.step)) - start
+  info = {"status": status, "steps": int(jax.device_get(state.step)), "final_loss": last["loss"],
+          "train_s": train_s, "steps_per_s_overall": done_steps / max(train_s, 1e-9)}
+  return state, info
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+  cfg = cli(FinetuneConfig, argv, description=__doc__)
+  try:
+    return run(cfg)
+  except (InputMismatch, ckpt_lib.CheckpointMismatch, ValueError) as e:
+    if isinstance(e, (InputMismatch, ckpt_lib.CheckpointMismatch)) or "DatasetError" in type(e).__name__:
+      raise SystemExit(f"train.octo_ft: {e}") from e
+    raise
+
+
+if __name__ == "__main__":
+  res = main()
+  sys.exit(0 if res.get("status") in ("done", "interrupted", "stopped") else 1)
