@@ -3,7 +3,7 @@
   python bench/bench_octo.py --presets octo_base,octo_small,octo_tiny --out runs/bench/octo.json
   python bench/bench_octo.py --quick --out /tmp/octo_quick.json      # CPU smoke (octo_tiny)
 
-What is timed (every variant is independent: a failure, OOM included, is reported and the rest go on):
+What is timed (every variant is independent: a failure, OOM included, is reported, the rest go on):
 
 * ``sample latency``: one full ``model.sample_actions`` call (its one jitted program: transformer
   pass, then the 20-step ``lax.scan`` denoiser) at batch 1, window 2, both cameras (256^2 primary,
@@ -11,8 +11,8 @@ What is timed (every variant is independent: a failure, OOM included, is reporte
   NOT timed (with a frozen encoder it runs once per instruction, see docs/OCTO.md). The T5 encoder
   is removed from the benchmarked config, so it is not even in memory; the timed programs are the
   same as for a checkpoint fed ``model.encode_tasks`` output. Median of ``--latency-iters`` calls
-  after warm-up, each ended by ``jax.block_until_ready``; inputs already on the device (the
-  ``host_inputs`` figure also moves numpy inputs each call).
+  after warm-up, each ended by ``jax.block_until_ready``; inputs already on the device
+  (``latency_ms_host_inputs_median`` also moves numpy inputs each call).
 * ``sample throughput``: the same call at batch 256, ``--throughput-iters`` calls queued back to
   back, samples/s = calls * batch / wall time.
 * ``train step``: one jitted step = ``jax.value_and_grad(model.loss_fn)`` (diffusion eps-MSE) +
@@ -28,9 +28,15 @@ What is timed (every variant is independent: a failure, OOM included, is reporte
   cudnn attention against einsum (the exact reference) on the same params, batch and rng; the
   tolerance is max(floor, 2 x the bf16-vs-fp32 einsum difference).
 
-``--time-budget-s`` (default 200 s from start) skips variants that would start later, most
-important first: priority-1 variants of every preset, then priority-2 ones. A device kind, the JAX
-version and a markdown table are printed last; ``--out`` writes every number as JSON.
+``--time-budget-s`` (default 190 s from start) skips variants that would start later. Order: the
+headline variants (bf16 / cudnn: latency, throughput, train at each batch) of every preset, then
+the comparisons (loss check, fp32 and einsum, remat) preset by preset; a cudnn variant that fails
+(not OOM) moves its einsum twin to the front. The device kind, the JAX version and a markdown
+table are printed last; ``--out`` writes every number as JSON.
+
+``--quick`` is a CPU smoke of the harness (fp32 einsum; cudnn is tried and reported as failing):
+octo_tiny cut to 1 transformer layer, batch 1, 1-2 iterations, XLA backend optimisation off for the
+train / loss-check programs. Its numbers mean nothing beyond "the code runs".
 """
 
 from __future__ import annotations
@@ -39,12 +45,12 @@ import argparse
 import copy
 import dataclasses
 import gc
-import json
 import math
 import os
 import platform
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
@@ -56,7 +62,7 @@ import numpy as np  # noqa: E402
 
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 
-ANCHOR_4090_MS = 77.0  # official octo-base sampling latency on an RTX 4090 (octo README)
+ANCHOR_4090_MS = 77.0  # official octo-base sampling latency on an RTX 4090 (issue 4's anchor)
 GOAL_H100_MS = 10.0
 DTYPES = {"fp32": jnp.float32, "bf16": jnp.bfloat16}
 # loss-check tolerance floors: (loss relative diff, token relative L2 diff)
@@ -65,7 +71,7 @@ _T0 = time.perf_counter()
 
 
 def log(msg: str) -> None:
-  print(f"[{time.perf_counter() - _T0:7.1f}s] {msg}", flush=True)
+  print(f"[{time.perf_counter() - _T0:7.1f}s cpu {time.process_time():6.1f}] {msg}", flush=True)
 
 
 # ---- variants --------------------------------------------------------------------------------
@@ -98,37 +104,39 @@ def plan(args: argparse.Namespace) -> list[Variant]:
   if args.quick:
     return [Variant("sample_latency", lb, "fp32", "einsum"),
             Variant("sample_throughput", tb, "fp32", "einsum"),
-            Variant("train", trains[0], "bf16", "einsum"),
-            Variant("loss_check", trains[0], checks=(("xla", "fp32"), ("cudnn", "bf16")))]
+            Variant("train", trains[0], "fp32", "einsum"),
+            Variant("loss_check", trains[0], "-", "-", checks=(("xla", "fp32"),
+                                                                ("cudnn", "bf16")))]
   lo, hi = min(trains), max(trains)
-  out = [Variant("sample_latency", lb, "bf16", "cudnn"),
-         Variant("sample_latency", lb, "fp32", "einsum"),
-         Variant("sample_throughput", tb, "bf16", "cudnn")]
-  out += [Variant("train", b, "bf16", "cudnn") for b in trains]
-  out += [Variant("loss_check", lo, checks=(("cudnn", "bf16"), ("xla", "bf16")))]
-  out += [Variant("sample_latency", lb, "bf16", "einsum", priority=2),
-          Variant("sample_throughput", tb, "bf16", "einsum", priority=2)]
-  for b in trains:
-    out.append(Variant("train", b, "bf16", "einsum", priority=2))
-    if b == lo:
-      out.append(Variant("train", b, "fp32", "einsum", priority=2))
-  if hi != lo:  # activation memory: remat on/off at the big batch (einsum without remat last)
-    out += [Variant("train", hi, "bf16", "cudnn", remat=True, priority=2),
-            Variant("train", hi, "bf16", "einsum", remat=True, priority=2)]
-    out = [v for v in out if not (v.kind == "train" and v.batch == hi and v.impl == "einsum"
-                                  and not v.remat)]
-    out.append(Variant("train", hi, "bf16", "einsum", priority=2))
-  return out
+  p1 = [Variant("sample_latency", lb, "bf16", "cudnn"),
+        Variant("sample_throughput", tb, "bf16", "cudnn")]
+  p1 += [Variant("train", b, "bf16", "cudnn") for b in trains]
+  p2 = [Variant("loss_check", lo, "-", "-", checks=(("cudnn", "bf16"), ("xla", "bf16"))),
+        Variant("sample_latency", lb, "fp32", "einsum"),
+        Variant("sample_latency", lb, "bf16", "einsum"),
+        Variant("sample_throughput", tb, "bf16", "einsum")]
+  p2 += [Variant("train", b, "bf16", "einsum") for b in trains if b != hi or hi == lo]
+  p2.append(Variant("train", lo, "fp32", "einsum"))
+  if hi != lo:  # remat on/off at the big batch; einsum without remat (the likeliest OOM) last
+    p2 += [Variant("train", hi, "bf16", "cudnn", remat=True),
+           Variant("train", hi, "bf16", "einsum", remat=True),
+           Variant("train", hi, "bf16", "einsum")]
+  return p1 + [dataclasses.replace(v, priority=2) for v in p2]
 
 
 # ---- per-preset context ----------------------------------------------------------------------
 
 
-def bench_config(name: str) -> tuple[dict, int]:
-  """The preset with its T5 encoder removed (language fed as embeddings), and the embedding width."""
+def bench_config(name: str, num_layers: Optional[int] = None) -> tuple[dict, int]:
+  """The preset with its T5 encoder removed (language fed as embeddings), and the embedding width.
+
+  ``num_layers`` overrides the transformer depth (``--quick`` only, to keep CPU compiles short).
+  """
   from mjx_octo.octo import load_config
 
   config = copy.deepcopy(load_config(name))
+  if num_layers:
+    config["model"]["transformer_kwargs"]["num_layers"] = int(num_layers)
   width = 768
   for spec in config["model"]["task_tokenizers"].values():
     if spec.get("name") == "LanguageTokenizer" and spec.get("kwargs", {}).get("encoder"):
@@ -237,6 +245,7 @@ class PresetCtx:
   setup_s: float
   seed: int
   _host: dict = dataclasses.field(default_factory=dict)
+  _models: dict = dataclasses.field(default_factory=dict)
 
   def host_inputs(self, batch: int) -> dict:
     if batch not in self._host:
@@ -247,30 +256,46 @@ class PresetCtx:
     return jax.device_put(self.host_inputs(batch))
 
   def variant_model(self, dtype: str, impl: str, remat: bool) -> Any:
-    """The shared params under a module built with this dtype / attention / remat (own cache)."""
+    """The shared params under a module built with this dtype / attention / remat.
+
+    One model (and program cache) per setting, so equal programs compile once.
+    """
     from mjx_octo.octo import OctoModel
 
-    module, _ = OctoModel.build_module(self.config, dtype=DTYPES[dtype], attention_impl=impl,
-                                       remat=remat)
-    return dataclasses.replace(self.model, module=module, _cache=type(self.model._cache)())
+    key = (dtype, impl, bool(remat))
+    if key not in self._models:
+      module, _ = OctoModel.build_module(self.config, dtype=DTYPES[dtype], attention_impl=impl,
+                                         remat=remat)
+      self._models[key] = dataclasses.replace(self.model, module=module,
+                                              _cache=type(self.model._cache)())
+    return self._models[key]
 
 
-def setup_preset(name: str, seed: int) -> PresetCtx:
+def setup_preset(name: str, seed: int, num_layers: Optional[int] = None) -> PresetCtx:
   from mjx_octo.octo import OctoModel, param_count
 
   t0 = time.perf_counter()
-  config, width = bench_config(name)
+  config, width = bench_config(name, num_layers)
   ctx = PresetCtx(name, config, width, None, {}, 0, 0.0, seed)
   example = ctx.host_inputs(1)
   ctx.model = OctoModel.from_config(config, example, rng=jax.random.PRNGKey(seed))
   ctx.n_params = param_count(ctx.model.params)
-  ctx.flops = matmul_flops(ctx.model, example)
+  try:
+    ctx.flops = matmul_flops(ctx.model, example)
+  except Exception as e:  # noqa: BLE001 - timings still work, MFU is then left out
+    ctx.flops = {"error": _first_line(e)}
+    log(f"{name}: analytic FLOPs failed ({ctx.flops['error']}); no MFU")
   jax.block_until_ready(ctx.model.params)
   ctx.setup_s = time.perf_counter() - t0
   return ctx
 
 
 # ---- measurements ----------------------------------------------------------------------------
+
+
+def _flops(ctx: PresetCtx, key: str, times: int) -> Optional[float]:
+  per = ctx.flops.get(key)
+  return per * times if per else None
 
 
 def _keys(seed: int, n: int) -> list[jax.Array]:
@@ -304,7 +329,7 @@ def bench_sample_latency(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -
   res = {"compile_s": first_s, "iters": n, "latency_ms_median": float(np.median(ms)),
          "latency_ms_mean": float(ms.mean()), "latency_ms_p10": float(np.percentile(ms, 10)),
          "latency_ms_p90": float(np.percentile(ms, 90)), "latency_ms_min": float(ms.min()),
-         "flops_per_call": ctx.flops["sample_per_example"] * v.batch}
+         "flops_per_call": _flops(ctx, "sample_per_example", v.batch)}
   if nh:
     host = ctx.host_inputs(v.batch)
     hk = keys[1 + args.warmup + n:]
@@ -334,10 +359,11 @@ def bench_sample_throughput(ctx: PresetCtx, v: Variant, args: argparse.Namespace
   outs = [model.sample_actions(obs, tasks, rng=k) for k in keys[1 + args.warmup:]]
   jax.block_until_ready(outs)
   wall = time.perf_counter() - t0
-  flops = ctx.flops["sample_per_example"] * v.batch * n
+  flops = _flops(ctx, "sample_per_example", v.batch * n)
   return {"compile_s": first_s, "iters": n, "call_ms": wall / n * 1e3,
-          "samples_per_s": n * v.batch / wall, "tflops_achieved": flops / wall / 1e12,
-          "mfu": flops / wall / (args.peak_tflops * 1e12)}
+          "samples_per_s": n * v.batch / wall,
+          "tflops_achieved": flops / wall / 1e12 if flops else None,
+          "mfu": flops / wall / (args.peak_tflops * 1e12) if flops else None}
 
 
 def cost_flops(compiled: Any) -> Optional[float]:
@@ -361,6 +387,16 @@ def memory_gb(compiled: Any) -> Optional[dict]:
             for k in ("argument", "output", "temp", "alias")}
   except Exception:  # noqa: BLE001 - not available on this backend
     return None
+
+
+def compile_lowered(lowered: Any, fast: bool) -> Any:
+  """``lowered.compile()``; ``fast`` (--quick) skips XLA's backend optimisation (CPU smoke)."""
+  if fast:
+    try:
+      return lowered.compile(compiler_options={"xla_backend_optimization_level": 0})
+    except Exception:  # noqa: BLE001 - an XLA that does not know the option
+      pass
+  return lowered.compile()
 
 
 def make_train_step(model: Any, tx: Any) -> Callable:
@@ -388,7 +424,8 @@ def bench_train(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -> dict:
   state = {"params": params, "opt": tx.init(params), "step": jnp.zeros((), jnp.int32),
            "rng": jax.random.PRNGKey(args.seed + 1)}
   t0 = time.perf_counter()
-  compiled = jax.jit(make_train_step(model, tx), donate_argnums=0).lower(state, batch).compile()
+  lowered = jax.jit(make_train_step(model, tx), donate_argnums=0).lower(state, batch)
+  compiled = compile_lowered(lowered, args.fast_compile)
   compile_s = time.perf_counter() - t0
   xla_flops, mem = cost_flops(compiled), memory_gb(compiled)
   t0 = time.perf_counter()
@@ -407,15 +444,16 @@ def bench_train(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -> dict:
   loss_last = float(loss)
   if not (np.isfinite(loss_first) and np.isfinite(loss_last)):
     raise FloatingPointError(f"non-finite loss: first {loss_first}, last {loss_last}")
-  flops = ctx.flops["train_per_example"] * v.batch
+  flops = _flops(ctx, "train_per_example", v.batch)
   peak = args.peak_tflops * 1e12
   res = {"compile_s": compile_s, "first_step_s": first_step_s, "iters": n,
          "step_ms": step_s * 1e3, "examples_per_s": v.batch / step_s,
-         "flops_per_step": flops, "tflops_achieved": flops / step_s / 1e12,
-         "mfu": flops / step_s / peak, "loss_first": loss_first, "loss_last": loss_last,
-         "xla_flops_per_step": xla_flops, "memory_gb": mem}
+         "flops_per_step": flops, "tflops_achieved": flops / step_s / 1e12 if flops else None,
+         "mfu": flops / step_s / peak if flops else None, "loss_first": loss_first,
+         "loss_last": loss_last, "xla_flops_per_step": xla_flops, "memory_gb": mem}
   if xla_flops:
-    res.update(mfu_xla=xla_flops / step_s / peak, xla_over_analytic=xla_flops / flops)
+    res.update(mfu_xla=xla_flops / step_s / peak,
+               xla_over_analytic=xla_flops / flops if flops else None)
   return res
 
 
@@ -437,20 +475,28 @@ def bench_loss_check(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -> di
     return (loss, out["readout_action"].tokens.astype(jnp.float32),
             out["obs"].tokens.astype(jnp.float32))
 
-  runs = [("einsum", "fp32")] + [("einsum", d) for d in sorted({d for _, d in v.checks})
-                                 if d != "fp32"] + list(v.checks)
   got: dict[str, Any] = {}
-  for impl, dt in dict.fromkeys(runs):
+
+  def run(impl: str, dt: str) -> dict:
     key = f"{impl}_{dt}"
+    if key in got:
+      return got[key]
     try:
       module = ctx.variant_model(dt, impl, False).module
       fn = jax.jit(lambda p: module.apply({"params": p}, method=body, rngs={"dropout": rng}))
+      fn = compile_lowered(fn.lower(ctx.model.params), args.fast_compile)
       loss, readout, toks = jax.device_get(fn(ctx.model.params))
       got[key] = {"loss": float(loss), "readout": readout, "obs": toks}
       log(f"  {ctx.name} loss check {key}: loss {float(loss):.6f}")
     except Exception as e:  # noqa: BLE001 - per-impl failure is a result
       got[key] = {"status": "oom" if _is_oom(e) else "error", "error": _first_line(e)}
       log(f"  {ctx.name} loss check {key}: FAILED {got[key]['error']}")
+    return got[key]
+
+  run("einsum", "fp32")
+  for impl, dt in v.checks:  # a reference only where its check ran (a failed impl costs nothing)
+    if "loss" in run(impl, dt):
+      run("einsum", dt)
   if "loss" not in got["einsum_fp32"]:
     raise RuntimeError(f"einsum fp32 reference failed: {got['einsum_fp32']['error']}")
 
@@ -513,10 +559,16 @@ def summary(row: dict) -> str:
   if k == "sample_throughput":
     return f"{row['samples_per_s']:,.0f}/s"
   if k == "train":
-    return f"{row['step_ms']:.1f} ms, MFU {100 * row['mfu']:.1f}%"
-  return ", ".join(f"{c['impl']}/{c['dtype']} " + (
-      ("ok" if c["match"] else "MISMATCH") if c["status"] == "ok" else c["status"])
-      for c in row["checks"].values())
+    mfu = f", MFU {100 * row['mfu']:.1f}%" if row.get("mfu") else ""
+    return f"{row['step_ms']:.1f} ms{mfu}"
+  cells = []
+  for c in row["checks"].values():
+    if c["status"] == "ok":
+      tok = max(c["readout_rel_l2"], c["obs_rel_l2"])
+      cells.append(f"{c['impl']} {'ok' if c['match'] else 'MISMATCH'} ({tok:.0e})")
+    else:
+      cells.append(f"{c['impl']} {c['status']}")
+  return ", ".join(cells)
 
 
 def detail(row: dict) -> str:
@@ -529,20 +581,23 @@ def detail(row: dict) -> str:
       s += f", numpy inputs {row['latency_ms_host_inputs_median']:.3f} ms"
     return s
   if k == "sample_throughput":
-    return (f"{row['samples_per_s']:,.1f} samples/s ({row['call_ms']:.1f} ms/call, "
-            f"{row['tflops_achieved']:.1f} TFLOP/s), first call {row['compile_s']:.1f} s")
+    tf = f", {row['tflops_achieved']:.1f} TFLOP/s" if row.get("tflops_achieved") else ""
+    return (f"{row['samples_per_s']:,.1f} samples/s ({row['call_ms']:.1f} ms/call{tf}), "
+            f"first call {row['compile_s']:.1f} s")
   if k == "train":
     x = (f", XLA {row['xla_flops_per_step'] / 1e12:.2f} TFLOP/step = MFU "
          f"{100 * row['mfu_xla']:.1f}%" if row.get("mfu_xla") else ", XLA FLOPs n/a")
-    return (f"{row['step_ms']:.2f} ms/step, {row['tflops_achieved']:.1f} TFLOP/s, MFU "
-            f"{100 * row['mfu']:.1f}%{x}, loss {row['loss_first']:.4f}->{row['loss_last']:.4f}"
-            f", compile {row['compile_s']:.1f} s")
+    m = (f", {row['tflops_achieved']:.1f} TFLOP/s, MFU {100 * row['mfu']:.1f}%"
+         if row.get("mfu") else "")
+    return (f"{row['step_ms']:.2f} ms/step{m}{x}, loss {row['loss_first']:.4f}->"
+            f"{row['loss_last']:.4f}, compile {row['compile_s']:.1f} s")
   parts = []
   for c in row["checks"].values():
     if c["status"] == "ok":
+      tok = max(c["readout_rel_l2"], c["obs_rel_l2"])
       parts.append(f"{c['impl']}/{c['dtype']} vs {c['reference']}: dloss {c['loss_rel_diff']:.1e}"
-                   f" (tol {c['loss_rel_tol']:.0e}), tokens {max(c['readout_rel_l2'], c['obs_rel_l2']):.1e}"
-                   f" (tol {c['tokens_rel_tol']:.0e}) {'ok' if c['match'] else 'MISMATCH'}")
+                   f" (tol {c['loss_rel_tol']:.0e}), tokens {tok:.1e} (tol "
+                   f"{c['tokens_rel_tol']:.0e}) {'ok' if c['match'] else 'MISMATCH'}")
     else:
       parts.append(f"{c['impl']}/{c['dtype']}: {c['status']} ({c['error']})")
   return "; ".join(parts)
@@ -567,7 +622,8 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
   p.add_argument("--presets", default=None, help="comma-separated (default octo_base; "
                  "--quick: octo_tiny)")
   p.add_argument("--out", default=None, help="JSON file for all numbers")
-  p.add_argument("--quick", action="store_true", help="CPU smoke: octo_tiny, batch 1-2, 2 iters")
+  p.add_argument("--quick", action="store_true",
+                 help="CPU smoke: octo_tiny with 1 layer, batch 1, 1-2 iters, fast compile")
   p.add_argument("--peak-tflops", type=float, default=989.0,
                  help="peak for MFU (989 = H100 SXM bf16 dense)")
   p.add_argument("--latency-batch", type=int, default=None)
@@ -580,15 +636,20 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
   p.add_argument("--warmup", type=int, default=None)
   p.add_argument("--time-budget-s", type=float, default=None,
                  help="skip variants starting after this many seconds (0 = no limit)")
+  p.add_argument("--num-layers", type=int, default=None,
+                 help="override the transformer depth (default: the preset's; --quick: 1)")
+  p.add_argument("--fast-compile", action=argparse.BooleanOptionalAction, default=None,
+                 help="XLA backend optimisation off for train / loss-check programs (--quick)")
   p.add_argument("--seed", type=int, default=0)
   args = p.parse_args(argv)
   defaults = dict(presets="octo_base", latency_batch=1, throughput_batch=256,
                   train_batches="16,256", latency_iters=50, host_input_iters=20,
-                  throughput_iters=10, train_iters=10, warmup=3, time_budget_s=200.0)
+                  throughput_iters=10, train_iters=10, warmup=3, time_budget_s=190.0,
+                  num_layers=0, fast_compile=False)
   if args.quick:
-    defaults.update(presets="octo_tiny", latency_batch=1, throughput_batch=2, train_batches="2",
-                    latency_iters=2, host_input_iters=2, throughput_iters=2, train_iters=2,
-                    warmup=1, time_budget_s=0.0)
+    defaults.update(presets="octo_tiny", latency_batch=1, throughput_batch=1, train_batches="1",
+                    latency_iters=2, host_input_iters=1, throughput_iters=2, train_iters=1,
+                    warmup=1, time_budget_s=0.0, num_layers=1, fast_compile=True)
   for k, val in defaults.items():
     if getattr(args, k) is None:
       setattr(args, k, val)
@@ -598,17 +659,17 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> dict:
-  # more of the GPU for the batch-256 steps (only effective before the backend starts)
-  os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.9")
-  t_start = time.perf_counter()
+  global _T0
+  _T0 = t_start = time.perf_counter()
+  warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
   args = parse_args(argv)
   dev = jax.devices()[0]
   meta = {"device_kind": dev.device_kind, "platform": dev.platform,
           "device_count": jax.device_count(), "jax_version": jax.__version__,
-          "jaxlib_version": getattr(jax.lib, "__version__", None) or _version("jaxlib"),
+          "jaxlib_version": _version("jaxlib"),
           "flax_version": _version("flax"), "optax_version": _version("optax"),
           "python": platform.python_version(), "host": platform.node(),
-          "peak_tflops": args.peak_tflops, "args": {k: v for k, v in vars(args).items()},
+          "peak_tflops": args.peak_tflops, "args": dict(vars(args)),
           "anchor_official_octo_base_rtx4090_ms": ANCHOR_4090_MS,
           "goal_h100_latency_ms": GOAL_H100_MS,
           "notes": ["language as precomputed T5 embeddings: T5 is neither timed nor loaded",
@@ -616,14 +677,20 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
                     "latency = median of single block_until_ready'd sample_actions calls"]}
   log(f"device {dev.device_kind} ({dev.platform}), jax {jax.__version__}, "
       f"peak {args.peak_tflops:g} TFLOP/s for MFU, presets {args.presets}")
+  kind = dev.device_kind
+  if dev.platform == "gpu" and ("PCIe" in kind or not any(k in kind for k in ("H100", "H200"))):
+    log(f"note: --peak-tflops {args.peak_tflops:g} is the H100 SXM bf16 dense peak; pass this "
+        f"device's ({dev.device_kind}) for a meaningful MFU")
   variants = plan(args)
-  order = list(dict.fromkeys(v.label for v in sorted(variants, key=lambda v: v.priority)))
+  order = list(dict.fromkeys(v.label for v in variants))
+  # the headline (priority-1) variants of every preset first, then the comparisons
   work = [(p, v) for prio in sorted({v.priority for v in variants})
           for p in args.presets for v in variants if v.priority == prio]
   ctxs: dict[str, Any] = {}
   preset_info: dict[str, dict] = {}
   rows: list[dict] = []
-  for preset, v in work:
+  while work:
+    preset, v = work.pop(0)
     row = {"preset": preset, "label": v.label, "kind": v.kind, "batch": v.batch,
            "dtype": v.dtype, "attention_impl": v.impl, "remat": v.remat, "priority": v.priority}
     elapsed = time.perf_counter() - t_start
@@ -635,13 +702,13 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
     if preset not in ctxs:
       try:
         log(f"{preset}: building model")
-        ctxs[preset] = setup_preset(preset, args.seed)
+        ctxs[preset] = setup_preset(preset, args.seed, args.num_layers)
         c = ctxs[preset]
-        preset_info[preset] = {"params": c.n_params, "tokens": c.flops["tokens"],
+        preset_info[preset] = {"params": c.n_params, "tokens": c.flops.get("tokens"),
                                "setup_s": c.setup_s, "flops": c.flops}
-        log(f"{preset}: {c.n_params:,} params (no T5), {c.flops['tokens']} tokens, "
-            f"{c.flops['fwd_per_example'] / 1e9:.1f} GFLOP fwd/example, "
-            f"{c.flops['sample_per_example'] / 1e9:.1f} GFLOP/sample, setup {c.setup_s:.1f} s")
+        fl = (f"{c.flops['tokens']} tokens, {c.flops['fwd_per_example'] / 1e9:.1f} GFLOP "
+              f"fwd/example, " if "tokens" in c.flops else "")
+        log(f"{preset}: {c.n_params:,} params (no T5), {fl}setup {c.setup_s:.1f} s")
       except Exception as e:  # noqa: BLE001
         ctxs[preset] = e
         preset_info[preset] = {"error": _first_line(e)}
@@ -665,6 +732,11 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
       log(f"{preset} {v.label}: {detail(row)} [{row['wall_s']:.1f} s]")
     else:
       log(f"{preset} {v.label}: {row['status'].upper()} {row['error']} [{row['wall_s']:.1f} s]")
+      if row["status"] == "error" and v.impl != "einsum" and v.kind != "loss_check":
+        # the fused attention is unavailable: measure the einsum twins next, not last
+        twins = [w for w in work if w[0] == preset and w[1].impl == "einsum" and
+                 (w[1].kind, w[1].batch, w[1].dtype) == (v.kind, v.batch, v.dtype)]
+        work = twins + [w for w in work if w not in twins]
 
   table = markdown_table(rows, args.presets, order)
   meta["total_s"] = time.perf_counter() - t_start
@@ -673,14 +745,20 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
     from mjx_octo.config import write_json
     write_json(args.out, result)
   print("", flush=True)
-  failed = [r for r in rows if r["status"] not in ("ok",)]
-  for r in failed:
-    print(f"- {r['preset']} {r['label']}: {r['status']}: {r.get('error', '')}")
-  base = next((r for r in rows if r["kind"] == "sample_latency" and r["status"] == "ok"), None)
-  if base is not None:
-    print(f"latency anchor: official octo-base {ANCHOR_4090_MS:g} ms on an RTX 4090; goal "
-          f"<= {GOAL_H100_MS:g} ms on H100 ({base['preset']} {base['label']}: "
-          f"{base['latency_ms_median']:.2f} ms). T5 not timed (precomputed embeddings).")
+  failures: dict[tuple, list[str]] = {}
+  for r in rows:
+    if r["status"] != "ok":
+      failures.setdefault((r["preset"], r["status"], r.get("error", "")), []).append(r["label"])
+  for (preset, status, err), labels in failures.items():
+    what = labels[0] if len(labels) == 1 else f"{len(labels)} variants"
+    print(f"- {preset} {what}: {status}: {err[:200]}")
+  lat = [r for r in rows if r["kind"] == "sample_latency" and r["status"] == "ok"]
+  lat = [r for r in lat if r["preset"] == "octo_base"] or lat
+  if lat:
+    best = min(lat, key=lambda r: r["latency_ms_median"])
+    print(f"latency anchor: official octo-base {ANCHOR_4090_MS:g} ms on an RTX 4090, goal "
+          f"<= {GOAL_H100_MS:g} ms on H100; best here {best['preset']} {best['label']}: "
+          f"{best['latency_ms_median']:.2f} ms. T5 not timed (precomputed embeddings).")
   print(f"total {meta['total_s']:.0f} s{'; JSON: ' + args.out if args.out else ''}")
   print(f"device: {dev.device_kind} ({dev.platform}) | jax {jax.__version__} | MFU peak "
         f"{args.peak_tflops:g} TFLOP/s (--peak-tflops; bf16 dense, also for fp32 rows)\n")
@@ -697,4 +775,6 @@ def _version(pkg: str) -> Optional[str]:
 
 
 if __name__ == "__main__":
+  # more of the GPU for the batch-256 steps (read when the backend starts, i.e. later)
+  os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.9")
   main()

@@ -1,4 +1,4 @@
-"""JAX-version compatibility shims, in one place.
+"""JAX-version and CPU-backend compatibility shims, in one place.
 
 brax 0.14.2 calls ``jax.device_put_replicated`` (google/brax#671), which JAX 0.10
 removed. We restore it with the same contract: a pytree whose leaves gain a leading
@@ -8,6 +8,10 @@ still has the function, ``install`` leaves it untouched.
 
 from __future__ import annotations
 
+import glob
+import importlib.util
+import os
+import warnings
 from typing import Any, Sequence
 
 import jax
@@ -36,4 +40,46 @@ def install() -> bool:
   if hasattr(jax, "device_put_replicated"):
     return False
   jax.device_put_replicated = device_put_replicated
+  return True
+
+
+# XLA's CPU fusion turns MJX's kinematics into single fused kernels of 30-90 ms: with fusion
+# off, a vmapped FrankaReach step on 16 envs drops from ~1.1 s to ~1.6 ms (docs/ENV.md).
+# Neural-network code is ~1.3x slower unfused, a far smaller cost. XLA reads the flag when
+# the backend starts, so it must be set before the first computation, and only where no
+# GPU will be used (it would apply to GPU compilation too).
+CPU_FUSION_FLAG = "--xla_disable_hlo_passes=fusion"
+CPU_FUSION_ENV = "MJX_OCTO_XLA_CPU_FUSION"  # "1" keeps XLA's default fusion on CPU
+
+
+def _gpu_possible() -> bool:
+  platforms = os.environ.get("JAX_PLATFORMS", "").lower()
+  if platforms:
+    return any(p in platforms for p in ("cuda", "gpu", "rocm", "tpu"))
+  if glob.glob("/dev/nvidia[0-9]*") or os.path.exists("/dev/kfd"):
+    return True
+  return importlib.util.find_spec("jax_cuda12_plugin") is not None or \
+      importlib.util.find_spec("jax_cuda13_plugin") is not None
+
+
+def _backend_started() -> bool:
+  try:
+    from jax._src import xla_bridge
+    return bool(getattr(xla_bridge, "_backends", {}))
+  except Exception:  # private API moved: assume not started
+    return False
+
+
+def configure_cpu_xla() -> bool:
+  """Turn XLA fusion off for CPU-only processes. Returns True when the flag was added."""
+  if os.environ.get(CPU_FUSION_ENV, "0") == "1" or _gpu_possible():
+    return False
+  flags = os.environ.get("XLA_FLAGS", "")
+  if "xla_disable_hlo_passes" in flags:
+    return False
+  if _backend_started():
+    warnings.warn(f"mjx_octo imported after JAX started its backend: MJX on CPU runs 10-700x "
+                  f"slower unless XLA_FLAGS={CPU_FUSION_FLAG} is set before JAX starts")
+    return False
+  os.environ["XLA_FLAGS"] = (flags + " " + CPU_FUSION_FLAG).strip()
   return True

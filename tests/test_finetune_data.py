@@ -60,7 +60,8 @@ def test_windows_chunks_and_padding():
   obs, act, apm = batch["observation"], batch["action"], batch["action_pad_mask"]
   start = np.repeat(arrays.episode_starts, arrays.episode_lengths)
   end = start + np.repeat(arrays.episode_lengths, arrays.episode_lengths) - 1
-  assert obs["image_primary"].shape == (B, W, 8, 8, 3) and obs["image_wrist"].shape == (B, W, 4, 4, 3)
+  assert obs["image_primary"].shape == (B, W, 8, 8, 3)
+  assert obs["image_wrist"].shape == (B, W, 4, 4, 3)
   assert act.shape == apm.shape == (B, W, H, 7) and apm.dtype == bool
   frames = obs["image_primary"][:, :, 0, 0, 0].astype(int)  # (B, W) frame ids
   np.testing.assert_array_equal(frames, obs["image_wrist"][:, :, 0, 0, 0])

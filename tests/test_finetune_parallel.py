@@ -26,7 +26,7 @@ from train import octo_ft
 args = json.loads(sys.argv[1])
 try:
   octo_ft.main(args + ["--batch-size", "3", "--out", sys.argv[2] + "_odd"])
-except ValueError as e:
+except SystemExit as e:
   print("ODD-BATCH-ERROR:", e)
 res = octo_ft.main(args)
 print("RESULT:", json.dumps({"devices": res["devices"], "status": res["status"]}))
@@ -36,8 +36,8 @@ print("RESULT:", json.dumps({"devices": res["devices"], "status": res["status"]}
 def test_two_devices_match_one(tmp_path, tmp_path_factory):
   write_tiny_dataset(tmp_path / "data")
   micro_model_preset(tmp_path / "micro.json")
-  common = {"num-steps": 3, "batch-size": 4, "compile-cache": tmp_path_factory.getbasetemp() / "ft_xla",
-            "checkpoint-every": 3}
+  common = {"num-steps": 3, "batch-size": 4, "checkpoint-every": 3,
+            "compile-cache": tmp_path_factory.getbasetemp() / "ft_xla"}
   from train import octo_ft
   one = octo_ft.main(micro_run_args(tmp_path, out=tmp_path / "one", **common))
   assert one["devices"] == 1 and one["status"] == "done"
@@ -50,7 +50,8 @@ def test_two_devices_match_one(tmp_path, tmp_path_factory):
                         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
   log = proc.stdout + proc.stderr
   assert proc.returncode == 0, log
-  assert "ODD-BATCH-ERROR: --batch-size 3 is not divisible by the 2 devices" in log, log
+  assert "ODD-BATCH-ERROR: train.octo_ft: --batch-size 3 is not divisible by the 2 devices" \
+      in log, log
   assert '"devices": 2' in log and '"status": "done"' in log, log
 
   rows = lambda d: [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
@@ -87,8 +88,9 @@ def test_batch_size_must_split_over_devices():
   class FakeMesh:
     shape = {parallel.DATA_AXIS: 4}
 
-  with pytest.raises(ValueError, match=r"--batch-size 10 is not divisible by the 4 devices.*8 or 12"):
+  with pytest.raises(ValueError, match=r"--batch-size 10 is not divisible by the 4 devices.*8 or"):
     parallel.check_batch_size(10, FakeMesh())
   assert parallel.launched_multihost({"MJX_OCTO_DISTRIBUTED": "1"})
   assert not parallel.launched_multihost({})
-  assert not parallel.launched_multihost({"JAX_COORDINATOR_ADDRESS": "x", "MJX_OCTO_DISTRIBUTED": "0"})
+  assert not parallel.launched_multihost({"JAX_COORDINATOR_ADDRESS": "x",
+                                          "MJX_OCTO_DISTRIBUTED": "0"})

@@ -76,11 +76,24 @@ def test_stop_and_resume_equals_uninterrupted(work, straight):
   assert len(stats["action"]["mean"]) == 7 and len(stats["action"]["std"]) == 7
 
 
+def test_host_prefetch_and_fused_steps_match(work, straight):
+  """The fallback for datasets that do not fit on the device, with 2 steps per jitted call."""
+  from train import octo_ft
+  res = octo_ft.main(args(work, "host", **{"num-steps": 6, "data-on-device": "no",
+                                           "steps-per-call": 2, "prefetch": 2}))
+  assert res["data"] == "host-prefetch" and res["status"] == "done"
+  rows = lambda d: [json.loads(l)["loss"] for l in (d / "metrics.jsonl").open()]
+  np.testing.assert_allclose(rows(work / "host"), rows(straight), rtol=1e-5)
+  a = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params_at(work / "host", 6))])
+  b = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params_at(straight, 6))])
+  assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b)
+
+
 def test_sigterm_saves_and_resumes(work, straight):
   out = work / "sigterm"
   env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
-  cmd = [sys.executable, "-m", "train.octo_ft", *args(work, "sigterm", **{"num-steps": 10_000,
-                                                                          "checkpoint-every": 1000})]
+  run_args = args(work, "sigterm", **{"num-steps": 10_000, "checkpoint-every": 1000})
+  cmd = [sys.executable, "-m", "train.octo_ft", *run_args]
   proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)
   try:

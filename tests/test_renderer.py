@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
@@ -11,14 +9,10 @@ import pytest
 from render import BatchRenderer
 
 HOME = np.array([0, 0, 0, -1.5708, 0, 1.5708, -0.7853])
-PANDA_XML = Path(__file__).resolve().parents[1] / "mjx_octo" / "assets" / "panda.xml"
 
 
 def panda_model() -> mujoco.MjModel:
-  try:
-    from mjx_octo.envs.panda_model import load_mj_model
-  except ImportError:
-    return mujoco.MjModel.from_xml_path(str(PANDA_XML))
+  from mjx_octo.envs.panda_model import load_mj_model
   return load_mj_model()
 
 

@@ -83,6 +83,13 @@ def test_normalizer_is_used():
                              np.asarray(raw.act(manual, jax.random.PRNGKey(0))), atol=1e-5)
 
 
+def test_networks_first_built_inside_a_trace_do_not_leak():
+  spec = NetworkSpec(20, 7, (12,), normalize_observations=True)  # not built anywhere else
+  jax.jit(lambda x: (sac_networks(spec), x)[1])(1.0)
+  shapes = jax.eval_shape(sac_networks(spec).policy_network.init, jax.random.PRNGKey(0))
+  assert shapes["params"]["hidden_0"]["kernel"].shape == (20, 12)
+
+
 # --- checkpoint IO -----------------------------------------------------------------------------
 
 def test_save_load_roundtrip_and_run_dir(tmp_path):
@@ -167,8 +174,11 @@ def test_teacher_evaluator_one_compile_both_modes():
   for det in (True, False):
     s = summarize(run(t, jax.random.PRNGKey(0), jnp.asarray(det)))
     assert s["num_episodes"] == 8 and 0.0 <= s["success_rate"] <= 1.0
-  if hasattr(run, "_cache_size"):  # private jax API; skip where it is gone
-    assert run._cache_size() == 1
+  s2 = summarize(run(_random_teacher(seed=7), jax.random.PRNGKey(1), False))  # another teacher
+  assert s2["num_episodes"] == 8
+  assert make_teacher_evaluator(env, num_envs=8, num_steps=20) is run
+  if hasattr(run.jitted, "_cache_size"):  # private jax API; skip where it is gone
+    assert run.jitted._cache_size() == 1
 
 
 # --- config ------------------------------------------------------------------------------------
@@ -186,51 +196,66 @@ def test_presets_parse_and_validate():
 
 # --- end to end on the real env ----------------------------------------------------------------
 
+# MJX on a 2-core CPU: ~30 ms per env step at batch 1, superlinear in the batch, and tens of
+# seconds to compile each program holding the step (brax's prefill, training epoch and
+# evaluator, and ours). So: 2 envs, a 20-step horizon, a few hundred env steps.
+TINY = ["--preset", "sac_cpu", "--num-envs", "2", "--episode-length", "20", "--num-timesteps", "300",
+        "--min-replay-size", "32", "--batch-size", "32", "--grad-updates-per-step", "2",
+        "--hidden-layer-sizes", "32", "32", "--num-evals", "1", "--num-eval-envs", "2", "--seed", "3"]
+
+
 @pytest.mark.slow
 def test_tiny_sac_run_trains_saves_loads_evaluates(tmp_path, capsys):
-  pytest.importorskip("mjx_octo.envs.franka_reach")
   from train import sac_brax
 
   out = tmp_path / "run"
   t0 = time.time()
-  summary = sac_brax.main(["--preset", "sac_cpu", "--out", str(out), "--num-envs", "4",
-                           "--num-timesteps", "1200", "--min-replay-size", "256",
-                           "--batch-size", "64", "--grad-updates-per-step", "2",
-                           "--hidden-layer-sizes", "32", "32", "--num-evals", "2",
-                           "--num-eval-envs", "4", "--seed", "3"])
+  summary = sac_brax.main([*TINY, "--out", str(out)])
   train_s = time.time() - t0
   printed = capsys.readouterr().out
-  assert "steps/s" in printed and "eval success" in printed
+  assert "steps/s" in printed and "eval success" in printed and "| deterministic |" in printed
 
   # run dir layout
   assert (out / "config.json").exists() and (out / "train_summary.json").exists()
   assert list((out / "tb").glob("events.out.tfevents*"))
   for name in ("network.json", "config.json", "train_summary.json", "policy"):
     assert (out / "teacher" / name).exists(), name
-  assert json.loads((out / "config.json").read_text())["num_envs"] == 4
-  assert summary["env_steps"] >= 1200 and summary["train_wall_s"] > 0
+  assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp dirs left
+  assert json.loads((out / "config.json").read_text())["num_envs"] == 2
+  assert json.loads((out / "train_summary.json").read_text())["env_steps"] == summary["env_steps"]
+  assert summary["env_steps"] >= 300 and summary["train_wall_s"] > 0
   for mode in ("deterministic", "stochastic"):
     r = summary["final_eval"][mode]
-    assert r["num_episodes"] == 4 and 0.0 <= r["success_rate"] <= 1.0
-    assert r["mean_steps_to_success"] is None or 1 <= r["mean_steps_to_success"] <= 200
-    assert 1 <= r["mean_length"] <= 200 and np.isfinite(r["mean_final_distance"])
+    assert r["num_episodes"] == 2 and 0.0 <= r["success_rate"] <= 1.0
+    assert r["mean_steps_to_success"] is None or 1 <= r["mean_steps_to_success"] <= 20
+    assert 1 <= r["mean_length"] <= 20 and np.isfinite(r["mean_final_distance"])
   assert 0.0 <= summary["brax_last_eval"]["eval/episode_success"] <= 1.0
 
-  # the loaded teacher is the saved one
+  # the loaded teacher is the trained one
   teacher = load_teacher(out)
-  assert teacher.network.hidden_layer_sizes == (32, 32) and teacher.config.num_envs == 4
+  assert teacher.network == NetworkSpec(20, 7, (32, 32), True) and teacher.config.num_envs == 2
+  trained = jax.tree_util.tree_leaves(sac_networks(teacher.network).policy_network.init(
+      jax.random.PRNGKey(0)))
+  assert len(jax.tree_util.tree_leaves(teacher.params)) == len(trained)
   obs = _obs(32)
   det = teacher.act(obs, jax.random.PRNGKey(0), True)
   sto = teacher.act(obs, jax.random.PRNGKey(0), False)
   assert det.shape == sto.shape == (32, 7) and not np.allclose(det, sto)
   assert np.all(np.abs(np.asarray(sto)) <= 1.0)
+  assert np.all(np.isfinite(np.asarray(det)))
 
-  # eval-only mode on the same dir
+  # eval-only mode on the same dir (reuses the compiled evaluator: same env, same shapes)
   t1 = time.time()
-  res = sac_brax.main(["--eval-only", "--load", str(out), "--num-eval-envs", "3"])
+  res = sac_brax.main(["--eval-only", "--load", str(out), "--num-eval-envs", "2",
+                       "--episode-length", "20"])
   eval_s = time.time() - t1
   assert set(res) == {"deterministic", "stochastic"}
-  assert all(r["num_episodes"] == 3 for r in res.values())
+  assert all(r["num_episodes"] == 2 and 0.0 <= r["success_rate"] <= 1.0 for r in res.values())
+  # same eval seed, same envs: the loaded teacher acts exactly like the in-memory trained one
+  for mode in ("deterministic", "stochastic"):
+    for k, v in summary["final_eval"][mode].items():
+      assert res[mode][k] == (v if v is None else pytest.approx(v, rel=1e-6, abs=1e-7)), (mode, k)
+  assert "| stochastic |" in capsys.readouterr().out
   print(f"tiny SAC: train+save {train_s:.0f}s, eval-only {eval_s:.0f}s")
 
 

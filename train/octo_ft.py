@@ -1,9 +1,9 @@
 """Finetune Octo on a demo dataset and evaluate it closed loop: ``python -m train.octo_ft``.
 
-  python -m train.octo_ft --dataset data/demos --num-envs 16           # seed recipe, from scratch
+  python -m train.octo_ft --dataset runs/demos --num-envs 16           # seed recipe, from scratch
   python -m train.octo_ft --pretrained ~/octo-small-1.5 --num-envs 256  # backbone in, head swapped
   python -m train.octo_ft --preset ft_octo_recipe --model octo_base     # Octo's optimiser recipe
-  python -m train.octo_ft --preset ft_cpu --dataset data/demos_cpu      # tiny, on CPU
+  python -m train.octo_ft --preset ft_cpu --dataset runs/demos_cpu     # tiny, on CPU
 
 Everything is checked before training: the dataset against the model (action dim,
 cameras and their shapes), a ``--pretrained`` checkpoint's cameras, and a checkpoint
@@ -23,7 +23,6 @@ import copy
 import dataclasses
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -131,7 +130,8 @@ def check_pretrained_cameras(pre_batch: Mapping[str, Any], arrays: data_lib.Demo
 
 
 def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
-                statistics: Mapping[str, Any]) -> tuple[Any, str]:
+                statistics: Mapping[str, Any], attention_impl: str = "einsum"
+                ) -> tuple[Any, str]:
   """(OctoModel, how it was initialised). Shapes are checked before anything is built."""
   from mjx_octo.octo import OctoModel, load_config, make_example_batch, swap_head
   from mjx_octo.octo import checkpoint as octo_ckpt
@@ -145,7 +145,8 @@ def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
     config = model_config_for(cfg, pre_config, arrays, where)
     batch = make_example_batch(config, window_size=cfg.window)
     model, report = swap_head(cfg.pretrained, config, batch, reinit=("heads_action/*",), rng=rng,
-                              dataset_statistics=dict(statistics), dtype=dtype)
+                              dataset_statistics=dict(statistics), dtype=dtype,
+                              attention_impl=attention_impl, remat=cfg.remat)
     how = (f"--pretrained {cfg.pretrained}: backbone loaded, action head swapped "
            f"(horizon {cfg.action_horizon}, dim {arrays.action_dim}); {report.summary()}")
     return model, how
@@ -153,8 +154,51 @@ def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
   config = model_config_for(cfg, load_config(cfg.model), arrays, where)
   batch = make_example_batch(config, window_size=cfg.window)
   model = OctoModel.from_config(config, batch, text_processor="config", rng=rng,
-                                dataset_statistics=dict(statistics), dtype=dtype)
+                                dataset_statistics=dict(statistics), dtype=dtype,
+                                attention_impl=attention_impl, remat=cfg.remat)
   return model, f"no pretrained weights: training from scratch ({cfg.model})"
+
+
+def sequence_length(model: Any) -> int:
+  """Tokens the transformer attends over, from the output groups' shapes (no compute)."""
+  obs, task = model.example_batch["observation"], model.example_batch["task"]
+  out = jax.eval_shape(lambda p: model.module.apply(
+      {"params": p}, obs, task, obs["timestep_pad_mask"], train=False, method="octo_transformer"),
+      model.params)
+  n = 0
+  for name, group in out.items():
+    if name in ("task", "obs"):
+      continue
+    shape = group.tokens.shape
+    n += shape[1] if len(shape) == 3 else shape[1] * shape[2]
+  return n
+
+
+def choose_attention(cfg: FinetuneConfig, model: Any, dtype: Any, per_device: int) -> Any:
+  """Resolve ``--attention-impl auto`` (probing cuDNN) and rebuild the module if it changes."""
+  from mjx_octo.octo import OctoModule
+  from mjx_octo.finetune.step import attention_supported
+
+  impl = cfg.attention_impl
+  gpu = jax.default_backend() == "gpu"
+  if impl == "auto":
+    impl = "einsum"
+    if gpu:
+      tk = model.config["model"]["transformer_kwargs"]
+      heads = int(tk["num_attention_heads"])
+      width = int(model.config["model"]["token_embedding_size"])
+      ok, why = attention_supported("cudnn", per_device, sequence_length(model), heads,
+                                    width // heads, dtype)
+      impl = "cudnn" if ok else "xla"
+      if not ok:
+        log.warning("cuDNN fused attention unavailable here (%s): using XLA attention", why)
+  log.info("attention: %s", impl)
+  if impl != "einsum":
+    module = OctoModule.from_model_config(model.config["model"], dtype=dtype,
+                                          attention_impl=impl, remat=cfg.remat,
+                                          t5_configs=model.t5_configs)
+    model = model.replace(module=module)
+  return model
 
 
 def frozen_fingerprint(frozen: Any) -> list[float]:
@@ -204,13 +248,14 @@ class Evaluator:
 
     cfg = self.cfg
     if parallel_size(params) > 1:  # the policy runs on one device
-      params = jax.device_put(params, jax.local_devices()[0])
+      params = parallel.local_copy(params)
     policy = policy_from_model(self.model, params, actions_per_chunk=cfg.actions_per_chunk,
                                tasks=self.tasks, stats=(self.mean, self.std), name="octo",
                                info={"training": f"finetuned {step} steps"})
     t0 = time.perf_counter()
     res = run_closed_loop(policy, cfg.num_envs, cfg.eval_seed, renderer=self.renderer(),
-                          max_steps=cfg.eval_max_steps, progress=False, checkpoint_step=step)
+                          max_steps=cfg.eval_max_steps, progress=sys.stderr.isatty(),
+                          checkpoint_step=step)
     summary = res.summary()
     episodes = [{"episode": r.episode, "start_distance": r.start_distance,
                  "result": "SUCCESS" if r.success else "TIMEOUT", "steps": r.steps,
@@ -251,8 +296,16 @@ def parallel_size(tree: Any) -> int:
 
 
 def _setup_logging() -> None:
-  if not logging.getLogger().handlers:
-    logging.basicConfig(level=logging.INFO, format="[%(name)s] %(message)s", stream=sys.stdout)
+  """INFO lines of this run on stdout, whatever another module did to the root logger."""
+  for name, tag in (("octo_ft", "octo_ft"), ("mjx_octo.finetune", "finetune")):
+    lg = logging.getLogger(name)
+    if not any(getattr(h, "_mjx_octo_ft", False) for h in lg.handlers):
+      h = logging.StreamHandler(sys.stdout)
+      h.setFormatter(logging.Formatter(f"[{tag}] %(message)s"))
+      h._mjx_octo_ft = True
+      lg.addHandler(h)
+    lg.setLevel(logging.INFO)
+    lg.propagate = False
   for noisy in ("absl", "jax._src.xla_bridge", "orbax", "jax._src.dispatch"):
     logging.getLogger(noisy).setLevel(logging.WARNING)
 
@@ -277,7 +330,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   mesh = parallel.make_mesh()
   per_device = parallel.check_batch_size(cfg.batch_size, mesh)
   out = Path(cfg.out)
-  main = jax.process_index() == 0
+  is_main = jax.process_index() == 0
 
   # ---- inputs, all checked before anything heavy
   ds = load_dataset(cfg.dataset, verify="fast")
@@ -304,6 +357,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   dtype = compute_dtype(cfg.bf16)
   model, how = build_model(cfg, arrays, dtype, stats)
   log.info("%s", how)
+  model = choose_attention(cfg, model, dtype, per_device)
   frozen_keys = tuple(cfg.optim.frozen_keys)
   counts = count_params(model.params, frozen_keys)
   log.info("params: %s trainable, %s frozen (%s); compute %s; %d device(s), %d per device",
@@ -313,23 +367,21 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   # ---- state
   rep = parallel.replicated(mesh)
   tx, schedule = make_optimizer(cfg.optim, cfg.num_steps, frozen_keys)
-  params = jax.device_put(model.params, rep)
-  _, frozen = split_frozen(params, frozen_keys)
+  trainable, frozen = split_frozen(parallel.replicate(model.params, mesh), frozen_keys)
   meta["frozen_fingerprint"] = frozen_fingerprint(frozen)
-  state = jax.jit(lambda p: create_state(p, tx, cfg.seed), out_shardings=rep)(params)
+  state = jax.jit(lambda p: create_state(p, tx, cfg.seed), out_shardings=rep)(trainable)
+  del trainable
   start = 0
   if resume_step is not None:
-    slim = ck.restore_state(resume_step, slim_state(state, frozen_keys))
+    state = ck.restore_state(resume_step, state)
     saved = ck.restore_meta(resume_step)
     if saved.get("frozen_fingerprint") is not None and not np.allclose(
         saved["frozen_fingerprint"], meta["frozen_fingerprint"], rtol=1e-6):
       raise InputMismatch(f"{ck.directory / str(resume_step)}: the frozen params (T5) differ from "
                           "the ones this checkpoint was trained with (another --pretrained or "
                           "--seed?)")
-    state = slim.replace(params=merge_frozen(slim.params, frozen))
     start = int(jax.device_get(state.step))
     log.info("resumed from %s at step %d", ck.directory / str(resume_step), start)
-  del params
 
   # ---- data
   want = cfg.data_on_device
@@ -341,7 +393,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   data = data_lib.place_data(arrays, mean, std, rep, on_device)
   from mjx_octo.finetune.policy import make_tasks
   tasks_host = make_tasks(model, cfg.instruction)
-  tasks = jax.device_put(tasks_host, rep)
+  tasks = parallel.replicate(tasks_host, mesh)
 
   # ---- step programs
   train_step = make_train_step(model.module, tx, schedule, batch_size=cfg.batch_size,
@@ -361,15 +413,19 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
 
   # ---- outputs
   tb = None
-  if main:
+  if is_main:
     out.mkdir(parents=True, exist_ok=True)
+    trim_metrics(out / "metrics.jsonl", start)
     write_json(out / "config.json", to_dict(cfg))
     from mjx_octo.octo import checkpoint as octo_ckpt
     octo_ckpt.write_metadata(out / "model", model.config, model.example_batch, stats)
+    ckpt_lib.write_frozen(out / "model", frozen)
     from tensorboardX import SummaryWriter
     tb = SummaryWriter(str(out / "tb"))
+  # Eval runs on process 0 only (its own devices, no collectives); the others wait in the
+  # next step's all-reduce.
   evaluator = Evaluator(cfg, model, tasks_host, mean, std, arrays.image_shapes(), out, tb) \
-      if cfg.num_envs > 0 else None
+      if cfg.num_envs > 0 and is_main else None
 
   result: dict[str, Any] = {"status": "running", "init": how, "start_step": start,
                             "num_steps": cfg.num_steps, "devices": mesh.size,
@@ -377,20 +433,21 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                             "data": "device" if on_device else "host-prefetch",
                             "device": jax.devices()[0].device_kind}
   try:
-    state, train_info = train_loop(cfg, state, single, multi, data, tasks, prefetch, ck, meta,
-                                   start, tb, out, evaluator, main, frozen_keys)
+    state, train_info = train_loop(cfg, state, frozen, single, multi, data, tasks, prefetch, ck,
+                                   meta, start, tb, out, evaluator, is_main)
     result.update(train_info)
     step = int(jax.device_get(state.step))
     if result["status"] == "done":
-      ck.save(step, slim_state(state, frozen_keys), meta)
+      ck.save(step, saveable(state), meta)
       ck.wait()
-      if main:
+      full = merge_frozen(state.params, frozen)
+      if is_main:
         model.config["finetune"]["steps"] = step
-        ckpt_lib.export_pretrained(model, state.params, step, out / "export", stats)
+        ckpt_lib.export_pretrained(model, full, step, out / "export", stats)
         result["export"] = str(out / "export")
         log.info("exported %s (octo layout, with dataset_statistics)", out / "export")
       if evaluator is not None:
-        final = evaluator(state.params, step, final=True)
+        final = evaluator(full, step, final=True)
         result["final_eval"] = final["summary"]
         result["video"] = final.get("video")
     if evaluator is not None:
@@ -407,27 +464,38 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     if tb is not None:
       tb.close()
   result["total_s"] = time.perf_counter() - t_start
-  if main:
+  if is_main:
     write_json(out / "results.json", result)
   return result
 
 
-def slim_state(state: TrainState, frozen_keys: tuple[str, ...]) -> TrainState:
-  """The state without frozen params: they never change, and T5 alone is 440 MB.
+def trim_metrics(path: Path, step: int) -> None:
+  """On resume, drop rows logged after the checkpoint (a hard kill leaves them behind)."""
+  if not path.exists():
+    return
+  keep = []
+  for line in path.read_text().splitlines():
+    try:
+      if json.loads(line)["step"] <= step:
+        keep.append(line)
+    except (ValueError, KeyError, TypeError):
+      continue
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp.write_text("".join(f"{line}\n" for line in keep))
+  os.replace(tmp, path)
 
-  Where the step donates its input, the saved arrays are copies: an async save must
-  not read buffers the next step reuses.
-  """
-  trainable, _ = split_frozen(state.params, frozen_keys)
-  slim = state.replace(params=trainable)
+
+def saveable(state: TrainState) -> TrainState:
+  """Where the step donates its input, save copies: an async save must not read buffers
+  the next step reuses. (The state holds no frozen params: T5 alone would be 440 MB.)"""
   if jax.default_backend() != "cpu":
-    slim = jax.tree.map(jnp.copy, slim)
-  return slim
+    return jax.tree.map(jnp.copy, state)
+  return state
 
 
-def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, tasks, prefetch,
-               ck: ckpt_lib.Checkpointer, meta: dict, start: int, tb, out: Path, evaluator,
-               main: bool, frozen_keys: tuple[str, ...]) -> tuple[TrainState, dict[str, Any]]:
+def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, multi, data, tasks,
+               prefetch, ck: ckpt_lib.Checkpointer, meta: dict, start: int, tb, out: Path,
+               evaluator, is_main: bool) -> tuple[TrainState, dict[str, Any]]:
   from tqdm.auto import tqdm
 
   k = cfg.steps_per_call
@@ -440,7 +508,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, task
   pending: list[tuple[int, int, Any]] = []  # dispatched, not yet checked
   acc = {"loss": 0.0, "grad_norm": 0.0, "n": 0}
   last = {"loss": None, "lr": None, "grad_norm": None}
-  metrics_f = open(out / "metrics.jsonl", "a") if main else None
+  metrics_f = open(out / "metrics.jsonl", "a") if is_main else None
   t_log, steps_log, paused = time.perf_counter(), 0, 0.0
   train_s, t_train0 = 0.0, time.perf_counter()
   status = "done"
@@ -466,8 +534,8 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, task
       last.update(loss=float(loss[-1]), grad_norm=float(gn[-1]),
                   lr=float(np.atleast_1d(host["lr"])[-1]))
 
-  bar = tqdm(total=stop_at, initial=start, desc="finetune", unit="step", disable=not main,
-             dynamic_ncols=True)
+  bar = tqdm(total=stop_at, initial=start, desc="finetune", unit="step", disable=not is_main,
+             dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
   sigs = ckpt_lib.StopSignals()
   try:
     with sigs:
@@ -479,11 +547,11 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, task
         else:
           imgs = None
         if n == k and multi is not None:
-          state, m = multi(state, data, tasks, imgs)
+          state, m = multi(state, frozen, data, tasks, imgs)
           pending.append((first, n, m))
         else:
           for j in range(n):
-            state, m = single(state, data, tasks,
+            state, m = single(state, frozen, data, tasks,
                               None if imgs is None else {c: v[j] for c, v in imgs.items()})
             pending.append((first + j, 1, m))
         resolve(keep_last=True)
@@ -498,7 +566,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, task
           row = {"step": step, "loss": acc["loss"] / max(acc["n"], 1),
                  "grad_norm": acc["grad_norm"] / max(acc["n"], 1), "lr": last["lr"],
                  "steps_per_s": sps}
-          if main:
+          if is_main:
             for key in ("loss", "lr", "grad_norm", "steps_per_s"):
               tb.add_scalar(key, row[key], step)
             metrics_f.write(json.dumps(row) + "\n")
@@ -509,13 +577,13 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, task
         if step % cfg.checkpoint_every == 0 or stopping:
           resolve(keep_last=False)
           t0 = time.perf_counter()
-          ck.save(step, slim_state(state, frozen_keys), meta)
+          ck.save(step, saveable(state), meta)
           paused += time.perf_counter() - t0
         if evaluator is not None and cfg.eval_every and step % cfg.eval_every == 0 \
             and step < cfg.num_steps and not stopping:
           resolve(keep_last=False)
           t0 = time.perf_counter()
-          evaluator(state.params, step, final=False)
+          evaluator(merge_frozen(state.params, frozen), step, final=False)
           dt = time.perf_counter() - t0
           paused += dt
           train_s -= dt
@@ -542,13 +610,15 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, single, multi, data, task
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+  """CLI entry; input and checkpoint mismatches exit with their message (no traceback)."""
+  from mjx_octo.config import ConfigError
+  from mjx_octo.dataset import DatasetError
+
   cfg = cli(FinetuneConfig, argv, description=__doc__)
   try:
     return run(cfg)
-  except (InputMismatch, ckpt_lib.CheckpointMismatch, ValueError) as e:
-    if isinstance(e, (InputMismatch, ckpt_lib.CheckpointMismatch)) or "DatasetError" in type(e).__name__:
-      raise SystemExit(f"train.octo_ft: {e}") from e
-    raise
+  except (InputMismatch, ckpt_lib.CheckpointMismatch, DatasetError, ConfigError) as e:
+    raise SystemExit(f"train.octo_ft: {e}") from e
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ T_LAUNCH = time.time()  # before the heavy imports: wall-clock is measured from 
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import shlex  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, Mapping, Sequence  # noqa: E402
@@ -95,14 +96,15 @@ def run_eval(args: SacBraxArgs) -> dict[str, Any]:
   _log(f"loaded teacher {checkpoint.resolve(args.load)} (hidden {teacher.network.hidden_layer_sizes}); "
        f"evaluating {args.num_eval_envs} envs x 1 episode, device {_device()}")
   t = time.time()
-  results = evaluate_teacher(teacher, make_env(), args.num_eval_envs, seed=args.eval_seed)
+  results = evaluate_teacher(teacher, make_env(args.episode_length), args.num_eval_envs,
+                             seed=args.eval_seed)
   _log(f"eval took {time.time() - t:.1f}s (compile included)")
   print(_table(results), flush=True)
   print(json.dumps({"eval": results}), flush=True)
   return results
 
 
-def run_train(args: SacBraxArgs, t_launch: float) -> dict[str, Any]:
+def run_train(args: SacBraxArgs, t_launch: float, command: str = "") -> dict[str, Any]:
   from tensorboardX import SummaryWriter
 
   cfg = SacConfig(**training_fields(args))
@@ -115,7 +117,7 @@ def run_train(args: SacBraxArgs, t_launch: float) -> dict[str, Any]:
        f"(replay ratio {replay_ratio(cfg):.1f}) | out {out}")
   writer = SummaryWriter(str(out / "tb"))
   try:
-    env = make_env()
+    env = make_env(cfg.episode_length)
     result = train(cfg, env=env, progress_fn=_progress_printer(cfg, writer), t_launch=t_launch)
     train_wall = time.time() - t_launch
     teacher = make_teacher(result.policy_params, result.normalizer, _network_spec(env, cfg), cfg)
@@ -140,7 +142,7 @@ def run_train(args: SacBraxArgs, t_launch: float) -> dict[str, Any]:
                 for e in result.evals],
       "device": _device(),
       "versions": _versions(),
-      "command": " ".join([Path(sys.executable).name, "-m", "train.sac_brax", *sys.argv[1:]]),
+      "command": command,
   }
   path = checkpoint.save(out / checkpoint.TEACHER_SUBDIR, result.policy_params, result.normalizer,
                          teacher.network, training_fields(cfg), summary)
@@ -173,9 +175,17 @@ def _versions() -> dict[str, str]:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
   """CLI entry; from the command line (argv None) wall-clock counts from process launch."""
   t_launch = T_LAUNCH if argv is None else time.time()
+  argv = sys.argv[1:] if argv is None else list(argv)
   args = cli(SacBraxArgs, argv)
-  return run_eval(args) if args.eval_only else run_train(args, t_launch)
+  if args.eval_only:
+    return run_eval(args)
+  return run_train(args, t_launch, shlex.join(["python", "-m", "train.sac_brax", *argv]))
 
 
 if __name__ == "__main__":
-  main()
+  from mjx_octo.config import ConfigError
+  from mjx_octo.teacher.checkpoint import TeacherCheckpointError
+  try:
+    main()
+  except (ConfigError, TeacherCheckpointError, ValueError) as e:
+    raise SystemExit(f"train.sac_brax: error: {e}") from None

@@ -11,8 +11,8 @@
 <mujoco model="mjx_octo_panda">
   <compiler angle="radian" autolimits="true"/>
 
-  <!-- One 0.05 s physics step per 0.05 s control step (FrankaReach n_substeps=1). The
-       servo gains below are tied to this timestep (kp = kv / timestep): retune both together.
+  <!-- One 0.05 s physics step per 0.05 s control step (FrankaReach n_substeps=1). The servo
+       gains (joint damping and actuator kp below) are tied to this timestep: retune together.
        No constraints at all: no contacts, and joint targets are clipped to the joint ranges
        instead of simulating limit constraints, so MJX never runs its constraint solver. -->
   <option timestep="0.05" integrator="Euler" gravity="0 0 0">
@@ -40,6 +40,7 @@
   <default>
     <default class="panda">
       <geom contype="0" conaffinity="0" group="1" material="white"/>
+      <!-- Per-joint damping (below) is the servo's velocity gain, see <actuator>. -->
       <joint axis="0 0 1" armature="0.1" damping="0" range="-2.8973 2.8973"/>
       <position ctrlrange="-2.8973 2.8973"/>
       <default class="dark">
@@ -55,7 +56,8 @@
       diffuse="0.2 0.2 0.22" specular="0 0 0"/>
     <geom name="floor" type="plane" size="2 2 0.05" material="floor" contype="0" conaffinity="0"/>
 
-    <!-- Fixed above and in front of the arm, looking back at it: sees arm and target zone. -->
+    <!-- Fixed above the workspace, in front of and to the right of the arm, looking back at
+         it: the whole arm and the whole target zone are in view at 256x256. -->
     <camera name="overhead" pos="1.05 -0.85 1.15" xyaxes="0.757 0.653 0.000 -0.350 0.406 0.844" fovy="50"/>
 
     <body name="target" mocap="true" pos="0.5 0 0.55">
@@ -129,7 +131,8 @@
                       <geom name="pad_right" type="box" class="dark" pos="0 -0.0125 0.095" size="0.0095 0.0015 0.012"/>
                       <!-- Franka's published flange-to-TCP offset for the hand is 0.1034 m. -->
                       <site name="fingertip" pos="0 0 0.1034" size="0.006" rgba="1 0.3 0.2 0.8" group="4"/>
-                      <!-- Behind the fingers, looking along them and tilted outward (hand +x). -->
+                      <!-- 10 cm out on the hand's -x side, looking along the fingers (hand +z), tilted
+                           toward them and toward hand +y (= forward at home): fingers at the bottom. -->
                       <camera name="wrist" pos="-0.1 0 0.01" xyaxes="0.000 -0.955 0.296 -0.927 0.111 0.358" fovy="75"/>
                     </body>
                   </body>

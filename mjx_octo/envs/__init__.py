@@ -24,6 +24,7 @@ from mjx_octo.envs.panda_model import (
     PANDA_XML,
     PandaModelError,
     load_mj_model,
+    pose_scene,
 )
 from mjx_octo.envs.wrappers import FreshAutoReset, RepeatAction, wrap_for_brax_training
 
@@ -31,6 +32,6 @@ __all__ = [
     "ACTION_SCALE", "INIT_NOISE", "MAX_STEPS", "MIN_START_DIST", "OBS_FINGERTIP", "OBS_QPOS",
     "OBS_QVEL", "OBS_SIZE", "OBS_SLICES", "OBS_TARGET", "SUCCESS_DIST", "TARGET_HIGH",
     "TARGET_LOW", "FrankaReach", "reward_fn", "HOME_QPOS", "JOINT_LOWER", "JOINT_UPPER",
-    "PANDA_XML", "PandaModelError", "load_mj_model", "FreshAutoReset", "RepeatAction",
+    "PANDA_XML", "PandaModelError", "load_mj_model", "pose_scene", "FreshAutoReset", "RepeatAction",
     "wrap_for_brax_training",
 ]

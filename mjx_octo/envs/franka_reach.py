@@ -45,6 +45,11 @@ def reward_fn(distance: jax.Array, success: jax.Array) -> jax.Array:
 class FrankaReach(Env):
   """Reach task; ``state.pipeline_state`` is an ``mjx.Data`` (target in ``mocap_pos[0]``).
 
+  The scene is fully given by ``(qpos, target)`` = ``(pipeline_state.qpos, info['target'])``:
+  a renderer calls ``panda_model.pose_scene(model, data, qpos, target)``. Derived positions
+  inside ``pipeline_state`` (``xpos``, ``site_xpos``) are MuJoCo's post-``mj_step`` values,
+  i.e. one step stale, and zero after reset; the obs fingertip is exact FK at ``qpos``.
+
   ``state.info``: ``rng`` (raw key for the next auto-reset), ``target`` (3,), ``steps`` (int32
   control steps taken), ``truncation`` (1.0 when the step hit ``max_steps`` without success).
   ``state.metrics``: ``success``, ``distance``, ``steps`` (float32).
@@ -64,7 +69,7 @@ class FrankaReach(Env):
     self.n_substeps = n_substeps
     self.init_noise = float(init_noise)
     self.max_steps = int(max_steps)
-    self._fingertip = self.mj_model.site(panda_model.FINGERTIP_SITE).id
+    self._fingertip_fk = panda_model.SiteFK(self.mj_model, panda_model.FINGERTIP_SITE)
     self._lower = jnp.asarray(self.mj_model.jnt_range[:, 0], jnp.float32)
     self._upper = jnp.asarray(self.mj_model.jnt_range[:, 1], jnp.float32)
     self._home = jnp.asarray(panda_model.HOME_QPOS, jnp.float32)
@@ -95,17 +100,15 @@ class FrankaReach(Env):
     rng, key_q, key_t = jax.random.split(rng, 3)
     noise = jax.random.uniform(key_q, (7,), minval=-self.init_noise, maxval=self.init_noise)
     qpos = jnp.clip(self._home + noise, self._lower, self._upper)
-    data = mjx.make_data(self.sys).replace(qpos=qpos, ctrl=qpos)
-    data = mjx.kinematics(self.sys, data)
-    fingertip = data.site_xpos[self._fingertip]
+    fingertip = self._fingertip_fk(qpos)
     target = self.sample_target(key_t, fingertip)
-    data = data.replace(mocap_pos=target[None].astype(data.mocap_pos.dtype))
+    data = mjx.make_data(self.sys).replace(qpos=qpos, ctrl=qpos, mocap_pos=target[None])
     distance = jnp.linalg.norm(fingertip - target)
     zero = jnp.zeros((), jnp.float32)
     info = {"rng": rng, "target": target, "steps": jnp.zeros((), jnp.int32), "truncation": zero}
     metrics = {"success": zero, "distance": distance, "steps": zero}
-    return State(pipeline_state=data, obs=self._obs(data, target), reward=zero, done=zero,
-                 metrics=metrics, info=info)
+    return State(pipeline_state=data, obs=self._obs(data, fingertip, target), reward=zero,
+                 done=zero, metrics=metrics, info=info)
 
   def step(self, state: State, action: jax.Array) -> State:
     data = state.pipeline_state
@@ -114,9 +117,9 @@ class FrankaReach(Env):
     data = data.replace(ctrl=ctrl)
     for _ in range(self.n_substeps):
       data = mjx.step(self.sys, data)
-    data = mjx.kinematics(self.sys, data)  # mjx.step leaves site_xpos at the pre-step qpos
+    fingertip = self._fingertip_fk(data.qpos)  # data.site_xpos is still at the pre-step qpos
     target = state.info["target"]
-    distance = jnp.linalg.norm(data.site_xpos[self._fingertip] - target)
+    distance = jnp.linalg.norm(fingertip - target)
     success = distance < SUCCESS_DIST
     steps = state.info["steps"] + 1
     timeout = steps >= self.max_steps
@@ -125,7 +128,7 @@ class FrankaReach(Env):
             "truncation": (timeout & ~success).astype(jnp.float32)}
     metrics = {"success": success.astype(jnp.float32), "distance": distance,
                "steps": steps.astype(jnp.float32)}
-    return state.replace(pipeline_state=data, obs=self._obs(data, target),
+    return state.replace(pipeline_state=data, obs=self._obs(data, fingertip, target),
                          reward=reward_fn(distance, success), done=done.astype(jnp.float32),
                          metrics=metrics, info=info)
 
@@ -136,12 +139,13 @@ class FrankaReach(Env):
     far = jnp.linalg.norm(cands - fingertip, axis=-1) >= MIN_START_DIST
     # All K draws too close has probability < 1e-10; the farthest zone corner is then used,
     # which is > 0.3 m from any point of the zone, so the guarantee holds unconditionally.
-    corner = self._zone_corners[jnp.argmax(jnp.linalg.norm(self._zone_corners - fingertip, axis=-1))]
+    corner_dists = jnp.linalg.norm(self._zone_corners - fingertip, axis=-1)
+    corner = self._zone_corners[jnp.argmax(corner_dists)]
     return jnp.where(jnp.any(far), cands[jnp.argmax(far)], corner)
 
-  def fingertip(self, state: State) -> jax.Array:
-    return state.pipeline_state.site_xpos[..., self._fingertip, :]
+  def fingertip_pos(self, qpos: jax.Array) -> jax.Array:
+    """Fingertip site position (world) at ``qpos``: exact FK, jittable."""
+    return self._fingertip_fk(qpos)
 
-  def _obs(self, data: mjx.Data, target: jax.Array) -> jax.Array:
-    return jnp.concatenate([data.qpos, data.qvel, data.site_xpos[self._fingertip],
-                            target]).astype(jnp.float32)
+  def _obs(self, data: mjx.Data, fingertip: jax.Array, target: jax.Array) -> jax.Array:
+    return jnp.concatenate([data.qpos, data.qvel, fingertip, target]).astype(jnp.float32)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -28,7 +29,7 @@ JOINT_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2
 JOINT_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 HOME_QPOS = np.array([0.0, 0.0, 0.0, -1.57079, 0.0, 1.57079, -0.7853])
 
-# Menagerie elements that make nq > 7 or reference the finger joints: removed on adaptation.
+# Files looked for, in order, in a menagerie franka_emika_panda directory.
 _MENAGERIE_FILES = ("panda.xml", "mjx_panda.xml")
 _PREFIX = "menagerie_"
 
@@ -71,7 +72,19 @@ def check_model(model: mujoco.MjModel, where: str) -> None:
   for i, name in enumerate(JOINT_NAMES):
     jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
     if model.jnt_qposadr[jid] != i:
-      raise PandaModelError(f"{where}: joint {name} must be qpos[{i}], is qpos[{model.jnt_qposadr[jid]}]")
+      raise PandaModelError(
+          f"{where}: joint {name} must be qpos[{i}], is qpos[{model.jnt_qposadr[jid]}]")
+
+
+def pose_scene(model: mujoco.MjModel, data: mujoco.MjData, qpos: np.ndarray,
+               target: np.ndarray) -> None:
+  """Put a C-MuJoCo scene at an env state for rendering: ``(qpos, target)`` is all it takes."""
+  data.qpos[:] = qpos
+  data.qvel[:] = 0.0
+  data.mocap_pos[0] = target
+  mujoco.mj_kinematics(model, data)
+  mujoco.mj_comPos(model, data)
+  mujoco.mj_camlight(model, data)  # cameras and lights follow the bodies
 
 
 def _find_menagerie_file(directory: Path) -> Path:
@@ -149,3 +162,50 @@ def _hand_extras(model: mujoco.MjModel) -> dict[str, dict]:
                    group=int(site.group[0])),
       "camera": dict(pos=cam.pos.copy(), quat=cam.quat.copy(), fovy=float(cam.fovy[0])),
   }
+
+
+class SiteFK:
+  """Forward kinematics of one site on a serial hinge chain, in jnp (works under jit/vmap).
+
+  The env needs the fingertip at the NEW qpos after every step; ``mjx.kinematics`` would
+  give it too, but costs a full tree pass and (on CPU) ~10 s of extra XLA compile per
+  jitted function. This is a dozen 3x3 products, built from the model's own constants and
+  tested against ``mj_kinematics`` (tests/test_kinematics.py).
+  """
+
+  def __init__(self, model: mujoco.MjModel, site: str = FINGERTIP_SITE):
+    site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
+    if site_id < 0:
+      raise PandaModelError(f"SiteFK: model has no site {site!r}")
+    links = []
+    body = int(model.site_bodyid[site_id])
+    while body != 0:
+      nj, adr = int(model.body_jntnum[body]), int(model.body_jntadr[body])
+      if nj > 1 or (nj == 1 and model.jnt_type[adr] != mujoco.mjtJoint.mjJNT_HINGE):
+        raise PandaModelError(f"SiteFK: body {model.body(body).name!r} needs at most one hinge")
+      rot = np.zeros(9)
+      mujoco.mju_quat2Mat(rot, model.body_quat[body])
+      joint = (int(model.jnt_qposadr[adr]), model.jnt_axis[adr].copy(), model.jnt_pos[adr].copy()
+               ) if nj else None
+      links.append((model.body_pos[body].copy(), rot.reshape(3, 3), joint))
+      body = int(model.body_parentid[body])
+    self._links = links[::-1]
+    self._site_pos = model.site_pos[site_id].copy()
+
+  def __call__(self, qpos: jnp.ndarray) -> jnp.ndarray:
+    pos, rot = jnp.zeros(3, qpos.dtype), jnp.eye(3, dtype=qpos.dtype)
+    for body_pos, body_rot, joint in self._links:
+      pos, rot = pos + rot @ body_pos.astype(qpos.dtype), rot @ body_rot.astype(qpos.dtype)
+      if joint is not None:
+        adr, axis, anchor = joint
+        jrot = _axis_rotation(jnp.asarray(axis, qpos.dtype), qpos[adr])
+        anchor = jnp.asarray(anchor, qpos.dtype)
+        pos, rot = pos + rot @ (anchor - jrot @ anchor), rot @ jrot
+    return pos + rot @ self._site_pos.astype(qpos.dtype)
+
+
+def _axis_rotation(axis: jnp.ndarray, angle: jnp.ndarray) -> jnp.ndarray:
+  """Rodrigues: rotation matrix of ``angle`` about unit ``axis``."""
+  x, y, z = axis
+  k = jnp.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=angle.dtype)
+  return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * k + (1 - jnp.cos(angle)) * (k @ k)

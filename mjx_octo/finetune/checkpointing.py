@@ -93,8 +93,10 @@ class Checkpointer:
     flat_like = tu.flatten_dict(dict(like), sep="/")
     missing = {k: v for k, v in flat_like.items() if k not in flat_saved}
     params = merge_frozen(saved, tu.unflatten_dict(missing, sep="/"))
-    want = {jax.tree_util.keystr(p): np.shape(x) for p, x in jax.tree_util.tree_leaves_with_path(like)}
-    got = {jax.tree_util.keystr(p): np.shape(x) for p, x in jax.tree_util.tree_leaves_with_path(params)}
+    def shapes(tree):
+      return {jax.tree_util.keystr(p): np.shape(x)
+              for p, x in jax.tree_util.tree_leaves_with_path(tree)}
+    want, got = shapes(like), shapes(params)
     if want != got:
       diff = sorted(set(want.items()) ^ set(got.items()))[:6]
       raise CheckpointMismatch(f"{self.directory / str(step)}: saved params do not fit the run's "
@@ -164,6 +166,35 @@ def dataset_statistics(action_stats: Mapping[str, Any], num_transitions: int,
   action["mask"] = [True] * len(action["mean"])
   return {"action": action, "num_transitions": int(num_transitions),
           "num_trajectories": int(num_trajectories)}
+
+
+FROZEN_FILE = "frozen.msgpack"
+
+
+def write_frozen(directory: str | Path, frozen: Any) -> Path | None:
+  """The frozen params (T5), once per run: train checkpoints leave them out."""
+  import os
+
+  import flax.serialization
+
+  if not jax.tree.leaves(frozen):
+    return None
+  path = Path(directory) / FROZEN_FILE
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp.write_bytes(flax.serialization.msgpack_serialize(jax.tree.map(np.asarray,
+                                                                    jax.device_get(frozen))))
+  os.replace(tmp, path)
+  return path
+
+
+def read_frozen(directory: str | Path) -> dict[str, Any] | None:
+  import flax.serialization
+
+  path = Path(directory) / FROZEN_FILE
+  if not path.is_file():
+    return None
+  return flax.serialization.msgpack_restore(path.read_bytes())
 
 
 def export_pretrained(model: Any, params: Any, step: int, directory: str | Path,

@@ -53,7 +53,7 @@ class FinetuneConfig:
 
   preset: str = ""  # set by --preset; recorded in the run's config.json
   # --- inputs
-  dataset: str = "data/demos"  # dataset directory (meta.json + arrays)
+  dataset: str = "runs/demos"  # dataset dir (meta.json + arrays), as train.collect_demos writes
   model: str = "octo_small"  # model preset: configs/octo_{tiny,small,base}.json or a path
   pretrained: str | None = None  # official/our checkpoint dir; the action head is swapped
   instruction: str = "reach the green target"  # the language task (T5-embedded once)
@@ -69,6 +69,10 @@ class FinetuneConfig:
   augment: AugmentConfig = AugmentConfig()
   bf16: bool | None = None  # bf16 compute, fp32 params/optimiser; None = on for GPU/TPU, off on CPU
   steps_per_call: int = 1  # train steps fused into one jitted lax.scan (cuts dispatch overhead)
+  # "auto": cuDNN fused attention on GPU with bf16 when it compiles at the model's shapes, else
+  # XLA's; einsum (the exact reference numerics) on CPU.
+  attention_impl: Literal["auto", "einsum", "xla", "cudnn"] = "auto"
+  remat: bool = False  # rematerialise each transformer block in the backward pass (memory)
   compile_cache: str | None = "~/.cache/mjx_octo/jax"  # persistent XLA cache; None = off
   # --- data placement
   data_on_device: Literal["auto", "yes", "no"] = "auto"  # "no" = host prefetch, same batches
@@ -100,7 +104,8 @@ class FinetuneConfig:
         (self.batch_size >= 1, f"--batch-size must be >= 1 (got {self.batch_size})"),
         (self.num_steps >= 0, f"--num-steps must be >= 0 (got {self.num_steps})"),
         (self.steps_per_call >= 1, f"--steps-per-call must be >= 1 (got {self.steps_per_call})"),
-        (self.checkpoint_every >= 1, f"--checkpoint-every must be >= 1 (got {self.checkpoint_every})"),
+        (self.checkpoint_every >= 1,
+         f"--checkpoint-every must be >= 1 (got {self.checkpoint_every})"),
         (self.keep >= 1, f"--keep must be >= 1 (got {self.keep})"),
         (self.log_every >= 1, f"--log-every must be >= 1 (got {self.log_every})"),
         (self.eval_every >= 0, f"--eval-every must be >= 0 (got {self.eval_every})"),
@@ -115,6 +120,8 @@ class FinetuneConfig:
         (self.optim.schedule in ("constant", "cosine"),
          f"--optim.schedule must be constant or cosine (got {self.optim.schedule!r})"),
     ]
+    from mjx_octo.config import ConfigError
+
     for ok, msg in checks:
       if not ok:
-        raise ValueError(f"FinetuneConfig: {msg}")
+        raise ConfigError(f"FinetuneConfig: {msg}")

@@ -200,8 +200,8 @@ def put_replicated(x: np.ndarray, sharding: jax.sharding.Sharding) -> jax.Array:
 def place_data(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray,
                replicated: jax.sharding.Sharding, images_on_device: bool) -> DeviceData:
   idx = frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)
-  index = FrameIndex(*(jax.device_put(idx[k], replicated) for k in FrameIndex._fields))
-  actions = jax.device_put(normalize_actions(arrays.actions, mean, std), replicated)
+  index = FrameIndex(*(put_replicated(idx[k], replicated) for k in FrameIndex._fields))
+  actions = put_replicated(normalize_actions(arrays.actions, mean, std), replicated)
   images = ({k: put_replicated(v, replicated) for k, v in arrays.images.items()}
             if images_on_device else {})
   return DeviceData(index, actions, images)

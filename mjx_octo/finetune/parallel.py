@@ -56,10 +56,12 @@ def make_mesh(devices: list[jax.Device] | None = None) -> Mesh:
 
 def check_batch_size(batch_size: int, mesh: Mesh) -> int:
   """Per-device batch; a clear error when the batch does not split evenly."""
+  from mjx_octo.config import ConfigError
+
   n = mesh.shape[DATA_AXIS]
   if batch_size % n:
     lo, hi = (batch_size // n) * n, (batch_size // n + 1) * n
-    raise ValueError(
+    raise ConfigError(
         f"--batch-size {batch_size} is not divisible by the {n} devices of the '{DATA_AXIS}' "
         f"mesh axis; use a multiple of {n} (e.g. {lo or hi} or {hi}), or limit the devices "
         f"with CUDA_VISIBLE_DEVICES")
@@ -81,6 +83,22 @@ def constrain_batch(tree: Any, mesh: Mesh) -> Any:
     return tree
   return jax.tree.map(
       lambda x: jax.lax.with_sharding_constraint(x, batch_sharding(mesh)), tree)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+  """Host or device arrays -> copies on every device of the mesh (multi-host safe)."""
+  sharding = replicated(mesh)
+
+  def put(x):
+    x = np.asarray(jax.device_get(x))
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+  return jax.tree.map(put, tree)
+
+
+def local_copy(tree: Any) -> Any:
+  """A replicated global array -> a copy on this process's first device (for eval)."""
+  dev = jax.local_devices()[0]
+  return jax.tree.map(lambda x: jax.device_put(x.addressable_data(0), dev), tree)
 
 
 def put_batch(x: np.ndarray, mesh: Mesh, leading: int = 0) -> jax.Array:

@@ -80,13 +80,18 @@ def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...]):
     action = jnp.clip(rad / stats["scale"], -1.0, 1.0)
     return {"hist": hist, "t": t + 1, "chunk": chunk}, action
 
-  fn = jax.jit(act)
+  # The carry (N frame histories) is reused in place where the backend can donate.
+  fn = jax.jit(act, donate_argnums=(3,) if jax.default_backend() != "cpu" else ())
   _PROGRAMS[cache_key] = (module, fn)
   return fn
 
 
 class OctoPolicy:
-  """Batched Octo policy over N envs; ``act`` is one jitted call per control step."""
+  """Batched Octo policy over N envs; ``act`` is one jitted call per control step.
+
+  The carry counts steps since ``init_carry``: all N episodes start together, as the
+  closed-loop runner runs them (one episode per env; finished envs are frozen).
+  """
 
   needs_images = True
 
@@ -109,9 +114,10 @@ class OctoPolicy:
                        f"head's action_dim {self.action_dim}")
     self.stats = {"mean": jnp.asarray(mean), "std": jnp.asarray(std),
                   "scale": jnp.asarray(action_scale(), jnp.float32)}
-    self.info = {"params": _param_count(params), "input": "+".join(
-        "overhead" if c == "image_primary" else c.removeprefix("image_") for c in self.image_shapes),
-        "training": "", **dict(info or {})}
+    cams = ["overhead" if c == "image_primary" else c.removeprefix("image_")
+            for c in self.image_shapes]
+    self.info = {"params": _param_count(params), "input": "+".join(cams), "training": "",
+                 **dict(info or {})}
     self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)))
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
@@ -149,11 +155,19 @@ def instruction_of(config: Mapping[str, Any]) -> str:
 
 def make_tasks(model: Any, instruction: str) -> dict[str, Any]:
   """Tasks for one instruction (batch 1), language precomputed by the frozen encoder."""
-  if model.text_processor is None:
-    ex = model.example_batch["task"]
-    tasks = {k: np.asarray(v)[:1] for k, v in ex.items() if k != "pad_mask_dict"}
-    tasks["pad_mask_dict"] = {k: np.asarray(v)[:1] for k, v in ex.get("pad_mask_dict", {}).items()}
-    log.info("text_processor null: using the example batch's task (language ids) as the task")
+  if model.text_processor is None:  # ids cannot be made from text: the example batch's ids
+    tasks: dict[str, Any] = {"pad_mask_dict": {}}
+    for k, v in model.example_batch["task"].items():
+      if k == "pad_mask_dict":
+        continue
+      if k == "language_instruction":
+        tasks[k] = jax.tree.map(lambda x: np.asarray(x)[:1], v)
+        tasks["pad_mask_dict"][k] = np.ones(1, bool)
+      else:  # goal images: absent (padded), as create_tasks(texts=...) makes them
+        tasks[k] = np.zeros_like(np.asarray(v)[:1])
+        tasks["pad_mask_dict"][k] = np.zeros(1, bool)
+    log.info("text_processor null: the task is the example batch's language ids, not %r",
+             instruction)
   else:
     tasks = model.create_tasks(texts=[instruction])
   try:
@@ -235,15 +249,22 @@ def load_model_and_params(path: str | Path) -> tuple[Any, Any, int | None]:
   if kind == "export":
     model = OctoModel.load_pretrained(root, dtype=_compute_dtype())
     return model, model.params, octo_ckpt.latest_step(root)
+  from mjx_octo.finetune.checkpointing import Checkpointer, read_frozen
+  from mjx_octo.finetune.optim import merge_frozen
+
   mdir = root / "model"
   config = octo_ckpt.read_config(mdir)
   batch = octo_ckpt.read_example_batch(mdir)
+  run_cfg = json.loads((root / "config.json").read_text()) if (root / "config.json").is_file() \
+      else {}
   model = OctoModel.from_config(config, batch, text_processor="config", dtype=_compute_dtype(),
-                                dataset_statistics=octo_ckpt.read_dataset_statistics(mdir))
-  from mjx_octo.finetune.checkpointing import Checkpointer
+                                dataset_statistics=octo_ckpt.read_dataset_statistics(mdir),
+                                rng=jax.random.PRNGKey(int(run_cfg.get("seed", 0))))
+  frozen = read_frozen(mdir)  # the run's T5 (pretrained or its seeded init), saved once
+  like = model.params if frozen is None else merge_frozen(model.params, frozen)
   ck = Checkpointer(root / "checkpoints", keep=10**6, async_save=False)
   try:
-    params = ck.restore_params(step, model.params)
+    params = ck.restore_params(step, like)
   finally:
     ck.close()
   return model, params, step
@@ -256,10 +277,10 @@ def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, **_: An
                      "checkpoints/<step> dirs, or an exported model dir)")
   model, params, step = load_model_and_params(checkpoint)
   ft = dict(model.config.get("finetune", {}))
+  info = {"training": f"finetuned {step} steps" if step else "finetuned",
+          "checkpoint": str(checkpoint), **{k: ft[k] for k in ("model", "pretrained") if k in ft}}
   return policy_from_model(model, params, actions_per_chunk=actions_per_chunk, name="octo",
-                           info={"training": f"finetuned {step} steps" if step else "finetuned",
-                                 "checkpoint": str(checkpoint), **{k: ft[k] for k in ft
-                                                                   if k in ("model", "pretrained")}})
+                           info=info)
 
 
 def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 1,

@@ -22,7 +22,7 @@ from mjx_octo.finetune import parallel
 from mjx_octo.finetune.augment import augment_images
 from mjx_octo.finetune.config import AugmentConfig
 from mjx_octo.finetune.data import DeviceData, assemble_batch, sample_window_index
-from mjx_octo.finetune.optim import FROZEN, TRAINABLE, param_labels
+from mjx_octo.finetune.optim import TRAINABLE, merge_frozen, param_labels
 from mjx_octo.finetune.state import TrainState, step_keys
 
 Metrics = dict[str, jax.Array]
@@ -34,6 +34,26 @@ def compute_dtype(bf16: bool | None) -> Any:
   if bf16 is None:
     bf16 = jax.default_backend() != "cpu"
   return jnp.bfloat16 if bf16 else jnp.float32
+
+
+def attention_supported(impl: str, batch: int, tokens: int, heads: int, head_dim: int,
+                        dtype: Any) -> tuple[bool, str]:
+  """Whether ``jax.nn.dot_product_attention(implementation=impl)`` compiles, forward and
+  backward, at the model's shapes (cuDNN fused attention depends on GPU, dtype and shapes)."""
+  if impl == "einsum":
+    return True, "einsum"
+  q = jax.ShapeDtypeStruct((batch, tokens, heads, head_dim), dtype)
+  mask = jax.ShapeDtypeStruct((batch, 1, tokens, tokens), jnp.bool_)
+
+  def f(q, k, v, m):
+    return jax.nn.dot_product_attention(q, k, v, mask=m, implementation=impl).astype(
+        jnp.float32).sum()
+
+  try:
+    jax.jit(jax.grad(f, argnums=(0, 1, 2))).lower(q, q, q, mask).compile()
+  except Exception as e:  # noqa: BLE001 - any failure means: do not use it
+    return False, f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
+  return True, impl
 
 
 def broadcast_tasks(tasks: Mapping[str, Any], batch_size: int) -> Any:
@@ -56,19 +76,19 @@ def make_train_step(module: nn.Module, tx: optax.GradientTransformation,
                     schedule: optax.Schedule, *, batch_size: int, window: int, horizon: int,
                     augment: AugmentConfig, mesh: Mesh,
                     frozen_keys: tuple[str, ...]) -> StepFn:
-  """``train_step(state, data, tasks, images=None) -> (state, metrics)``, not yet jitted.
+  """``train_step(state, frozen, data, tasks, images=None) -> (state, metrics)``, not jitted.
 
+  ``state.params`` holds the trainable params; ``frozen`` (T5, ...) is a separate
+  argument, never donated, differentiated or updated, so it costs the step nothing.
   ``images`` ({camera: (B, W, H, W, 3) u8}) are the host-prefetched frames of this
   step; None means gather them from ``data.images`` on the device.
   """
 
-  def loss_fn(params, batch, tasks, key):
-    labels = param_labels(params, frozen_keys)
-    params = jax.tree.map(lambda p, lab: jax.lax.stop_gradient(p) if lab == FROZEN else p,
-                          params, labels)
-    return octo_loss(module, params, batch, tasks, key, train=True)
+  def loss_fn(params, frozen, batch, tasks, key):
+    full = merge_frozen(params, jax.lax.stop_gradient(frozen))
+    return octo_loss(module, full, batch, tasks, key, train=True)
 
-  def train_step(state: TrainState, data: DeviceData, tasks: Any,
+  def train_step(state: TrainState, frozen: Any, data: DeviceData, tasks: Any,
                  images: Mapping[str, jax.Array] | None = None) -> tuple[TrainState, Metrics]:
     k_sample, k_aug, k_model = step_keys(state.rng, state.step)
     wi = parallel.constrain_batch(
@@ -80,7 +100,7 @@ def make_train_step(module: nn.Module, tx: optax.GradientTransformation,
     batch["observation"].update(augment_images(k_aug, cams, augment))
     tasks_b = parallel.constrain_batch(broadcast_tasks(tasks, batch_size), mesh)
     (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state.params, batch, tasks_b, k_model)
+        state.params, frozen, batch, tasks_b, k_model)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     labels = jax.tree.leaves(param_labels(grads, frozen_keys))
@@ -98,9 +118,9 @@ def scan_steps(train_step: StepFn, num: int) -> StepFn:
 
   Host-prefetched ``images`` then carry a leading (num,) axis too.
   """
-  def multi(state, data, tasks, images=None):
+  def multi(state, frozen, data, tasks, images=None):
     def body(s, imgs):
-      return train_step(s, data, tasks, imgs)
+      return train_step(s, frozen, data, tasks, imgs)
     return jax.lax.scan(body, state, images, length=num)
   return multi
 

@@ -10,6 +10,7 @@ exactly one episode.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -55,20 +56,40 @@ def run_episodes(env: Any, act: ActFn, key: jax.Array, num_envs: int,
   return stats
 
 
+@functools.lru_cache(maxsize=8)
 def make_teacher_evaluator(env: Any, num_envs: int, num_steps: int | None = None
                            ) -> Callable[..., EpisodeStats]:
-  """Jitted ``(teacher, key, deterministic) -> EpisodeStats``; one compile serves both modes."""
+  """``(teacher, key, deterministic) -> EpisodeStats``, jitted once per network shape.
+
+  Params and normaliser are traced arguments and ``deterministic`` is a traced
+  bool, so every teacher of one shape, in both modes, reuses one compiled program
+  (CPU compiles of the MJX step take tens of seconds). Cached per ``env`` object.
+  """
+  from mjx_octo.teacher.policy import Teacher
+
   if num_steps is None:
-    from mjx_octo.envs import MAX_STEPS
-    num_steps = MAX_STEPS
+    num_steps = int(getattr(env, "max_steps", 0)) or _default_steps()
   if num_envs < 1:
     raise ValueError(f"--num-eval-envs must be >= 1, got {num_envs}")
 
-  def evaluate(teacher: Any, key: jax.Array, deterministic: jax.Array) -> EpisodeStats:
+  @functools.partial(jax.jit, static_argnames="network")
+  def core(params: Any, normalizer: Any, key: jax.Array, deterministic: jax.Array,
+           network: Any) -> EpisodeStats:
+    teacher = Teacher(params=params, normalizer=normalizer, network=network)
     act = lambda obs, k: teacher.act(obs, k, deterministic)
     return run_episodes(env, act, key, num_envs, num_steps)
 
-  return jax.jit(evaluate)
+  def evaluate(teacher: Any, key: jax.Array, deterministic: bool | jax.Array = True) -> EpisodeStats:
+    return core(teacher.params, teacher.normalizer, key, jnp.asarray(deterministic),
+                network=teacher.network)
+
+  evaluate.jitted = core  # type: ignore[attr-defined]  (tests count compiles)
+  return evaluate
+
+
+def _default_steps() -> int:
+  from mjx_octo.envs import MAX_STEPS
+  return MAX_STEPS
 
 
 def summarize(stats: EpisodeStats) -> dict[str, float | int | None]:
@@ -94,5 +115,5 @@ def evaluate_teacher(teacher: Any, env: Any, num_envs: int, seed: int = 0,
   key = jax.random.PRNGKey(seed)
   out = {}
   for mode, det in (("deterministic", True), ("stochastic", False)):
-    out[mode] = summarize(jax.device_get(run(teacher, key, jnp.asarray(det))))
+    out[mode] = summarize(jax.device_get(run(teacher, key, det)))
   return out

@@ -31,9 +31,12 @@ def sac_networks(spec: NetworkSpec) -> Any:
 
   preprocess = (running_statistics.normalize if spec.normalize_observations
                 else brax_types.identity_observation_preprocessor)
-  return brax_sac_networks.make_sac_networks(
-      observation_size=spec.obs_size, action_size=spec.action_size,
-      preprocess_observations_fn=preprocess, hidden_layer_sizes=spec.hidden_layer_sizes)
+  # brax builds arrays (a dummy obs) at construction; keep them concrete even when the
+  # first call happens inside a trace, or the cached networks would hold a leaked tracer.
+  with jax.ensure_compile_time_eval():
+    return brax_sac_networks.make_sac_networks(
+        observation_size=spec.obs_size, action_size=spec.action_size,
+        preprocess_observations_fn=preprocess, hidden_layer_sizes=spec.hidden_layer_sizes)
 
 
 @flax.struct.dataclass

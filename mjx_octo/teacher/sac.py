@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from typing import Any, Callable, Mapping
 
 import jax
@@ -38,7 +39,7 @@ class SacConfig:
   num_timesteps: int = 300_000
   """Total env steps (brax rounds up to whole actor steps)."""
   episode_length: int = 200
-  """Must equal the env's own truncation horizon (mjx_octo.envs.MAX_STEPS)."""
+  """Env horizon: FrankaReach(max_steps=...) and brax's eval unroll (contract: MAX_STEPS = 200)."""
   action_repeat: int = 1
   """Env steps per policy step (1: the env's control rate is already chosen for the task)."""
   batch_size: int = 512
@@ -53,7 +54,7 @@ class SacConfig:
   """Multiplies rewards in the critic target. brax starts alpha at 1 and tunes it
   with a fixed Adam lr, so with unit rewards (|r| < 1 here) the entropy bonus
   drowns the task for thousands of updates; x10 is like starting alpha at 0.1."""
-  grad_updates_per_step: int = 16
+  grad_updates_per_step: int = 32
   """SGD steps per actor step: replay ratio = batch_size * this / num_envs."""
   hidden_layer_sizes: tuple[int, ...] = (256, 256)
   """Hidden widths of both the policy and the Q networks."""
@@ -110,10 +111,15 @@ class TrainResult:
   time_to_success: dict[str, float] | None
 
 
-def make_env() -> Any:
-  """The teacher's task; imported lazily so configs and IO load without MuJoCo."""
-  from mjx_octo.envs import FrankaReach
-  return FrankaReach()
+@functools.lru_cache(maxsize=4)
+def make_env(episode_length: int | None = None) -> Any:
+  """The teacher's task with horizon ``episode_length`` (default the env's MAX_STEPS).
+
+  Cached, so training and evaluation in one process share the env object and the
+  evaluator compiled for it. Imported lazily so configs and IO load without MuJoCo.
+  """
+  from mjx_octo.envs import MAX_STEPS, FrankaReach
+  return FrankaReach(max_steps=MAX_STEPS if episode_length is None else episode_length)
 
 
 def default_wrap_env_fn() -> Callable[..., Any]:
@@ -147,7 +153,7 @@ def train(cfg: SacConfig, env: Any = None, wrap_env_fn: Callable[..., Any] | Non
 
   cfg.validate()
   t0 = time.time() if t_launch is None else t_launch
-  env = make_env() if env is None else env
+  env = make_env(cfg.episode_length) if env is None else env
   wrap_env_fn = default_wrap_env_fn() if wrap_env_fn is None else wrap_env_fn
   evals: list[dict[str, float]] = []
   solved: dict[str, float] | None = None
@@ -161,6 +167,9 @@ def train(cfg: SacConfig, env: Any = None, wrap_env_fn: Callable[..., Any] | Non
     flat["env_steps"] = float(step)
     evals.append(flat)
     success = flat.get(EVAL_SUCCESS_KEY)
+    if success is not None and success > 1.0 + 1e-6:
+      warnings.warn(f"{EVAL_SUCCESS_KEY} = {success:.3f} > 1: the env's `success` metric is not "
+                    "a terminal indicator, so brax's per-episode sum is no longer a success rate")
     if solved is None and success is not None and success >= cfg.success_threshold:
       solved = {"env_steps": float(step), "wall_s": elapsed, "eval_success": success}
     if progress_fn is not None:

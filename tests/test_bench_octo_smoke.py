@@ -1,0 +1,70 @@
+"""CPU smoke of bench/bench_octo.py: the ``--quick`` path in-process, then the JSON it writes."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load_bench():
+  spec = importlib.util.spec_from_file_location("bench_octo", REPO / "bench" / "bench_octo.py")
+  mod = importlib.util.module_from_spec(spec)
+  sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
+  spec.loader.exec_module(mod)
+  return mod
+
+
+@pytest.mark.slow
+def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+  bench = _load_bench()
+  out = tmp_path / "octo_quick.json"
+  result = bench.main(["--quick", "--out", str(out)])
+  printed = capsys.readouterr().out.strip().splitlines()
+  data = json.loads(out.read_text())
+  assert data["table"] == result["table"]
+
+  meta = data["meta"]
+  for key in ("device_kind", "platform", "jax_version", "peak_tflops", "total_s"):
+    assert meta[key], key
+  assert meta["peak_tflops"] == pytest.approx(989.0)
+  info = data["presets"]["octo_tiny"]
+  assert info["params"] > 0 and info["tokens"] == 690
+  flops = info["flops"]
+  assert flops["train_per_example"] == pytest.approx(3 * flops["fwd_per_example"])
+  assert flops["sample_per_example"] > 0
+
+  rows = {r["kind"]: r for r in data["rows"]}
+  assert set(rows) == {"sample_latency", "sample_throughput", "train", "loss_check"}
+  for row in rows.values():
+    assert row["status"] == "ok", (row["label"], row.get("error"))
+    assert row["preset"] == "octo_tiny" and row["batch"] in (1, 2)
+  lat = rows["sample_latency"]
+  for key in ("latency_ms_median", "latency_ms_p90", "latency_ms_host_inputs_median",
+              "compile_s", "flops_per_call"):
+    assert lat[key] > 0, key
+  thr = rows["sample_throughput"]
+  for key in ("samples_per_s", "call_ms", "tflops_achieved", "mfu"):
+    assert thr[key] > 0, key
+  train = rows["train"]
+  for key in ("step_ms", "examples_per_s", "flops_per_step", "tflops_achieved", "mfu",
+              "compile_s", "loss_first", "loss_last"):
+    assert train[key] > 0, key
+  assert train["xla_flops_per_step"] is None or train["xla_flops_per_step"] > 0
+
+  checks = rows["loss_check"]["checks"]
+  assert checks["xla_fp32"]["status"] == "ok" and checks["xla_fp32"]["match"], checks["xla_fp32"]
+  assert checks["xla_fp32"]["loss"] > 0
+  # cuDNN is absent on CPU: reported per check, not raised
+  assert checks["cudnn_bf16"]["status"] in ("ok", "error", "oom")
+  if checks["cudnn_bf16"]["status"] != "ok":
+    assert checks["cudnn_bf16"]["error"]
+
+  # the markdown table comes last
+  assert printed[-1].startswith("| loss check")
+  assert any(line.startswith("| measurement | octo_tiny |") for line in printed[-6:])

@@ -1,0 +1,169 @@
+"""End to end: random teacher -> rollouts + renderer -> dataset -> micro Octo -> a few train steps
+-> closed-loop eval on 2 MJX envs (results JSON, MP4, export) -> ``train.eval``'s octo loader.
+Plus the eval policy's bookkeeping (history window, chunks, units) on a stand-in model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from test_finetune_data import micro_model_preset, micro_run_args
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _Transformer:
+  def __call__(self, obs, tasks, tpm, train=False):
+    return {"obs": obs, "tpm": tpm}
+
+
+class _Head:
+  horizon, dim = 4, 7
+
+  def predict_action(self, out, rng=None, train=False):
+    """Chunk entries encode what the model saw: h*100 + frame id (pixel) of window slot h%W."""
+    img = out["obs"]["image_primary"][:, :, 0, 0, 0].astype(jnp.float32)  # (N, W)
+    tpm = out["tpm"].astype(jnp.float32)
+    w = img.shape[1]
+    h = jnp.arange(self.horizon)
+    vals = h[None] * 100.0 + img[:, h % w] + 1000.0 * tpm[:, h % w]
+    return jnp.broadcast_to(vals[:, :, None], (img.shape[0], self.horizon, self.dim))
+
+
+class FakeModule:
+  """Stand-in for OctoModule.apply(..., method=body): no params, deterministic chunks."""
+  octo_transformer = _Transformer()
+  heads = {"action": _Head()}
+
+  def apply(self, variables, method):
+    return method(self)
+
+
+def test_policy_history_window_chunks_and_units():
+  from mjx_octo.finetune.policy import OctoPolicy
+  mean, std = np.full(7, 0.5, np.float32), np.full(7, 2.0, np.float32)
+  shapes = {"image_primary": (4, 4, 3), "image_wrist": (2, 2, 3)}
+
+  def frames(t):
+    p = np.zeros((2, 4, 4, 3), np.uint8)
+    p[:, 0, 0, 0] = [t + 1, t + 11]  # env 0 sees frame id t+1, env 1 t+11
+    return {"state": np.zeros((2, 20), np.float32), "image_primary": p,
+            "image_wrist": np.zeros((2, 2, 2, 3), np.uint8)}
+
+  def raw(action):  # env units -> the normalised value the head produced
+    return (np.asarray(action) * 0.1 - mean) / std
+
+  for k in (1, 2):
+    pol = OctoPolicy(FakeModule(), {}, {}, mean, std, window=2, action_horizon=4, action_dim=7,
+                     image_shapes=shapes, actions_per_chunk=k)
+    carry = pol.init_carry(2)
+    seen = []
+    for t in range(4):
+      carry, a = pol.act(carry, frames(t), jax.random.PRNGKey(t))
+      assert a.shape == (2, 7) and np.all(np.abs(a) <= 1)
+      seen.append(raw(a)[:, 0])
+    # units: radians = a * std + mean, env action = radians / 0.1, clipped to [-1, 1]
+    assert np.all(np.abs(np.asarray(a)) == 1.0)  # these fake values are far out of range
+  # unclipped check with a scale that keeps values in range
+  pol = OctoPolicy(FakeModule(), {}, {}, np.zeros(7), np.full(7, 1e-5), window=2, action_horizon=4,
+                   action_dim=7, image_shapes=shapes, actions_per_chunk=2)
+  carry = pol.init_carry(2)
+  vals = []
+  for t in range(4):
+    carry, a = pol.act(carry, frames(t), jax.random.PRNGKey(t))
+    vals.append(np.asarray(a)[:, 0] * 0.1 / 1e-5)
+  vals = np.round(np.stack(vals)).astype(int)  # (t, env)
+  # t=0: new chunk; slot 0 = h0 on window slot 0 (padded: first frame repeated, tpm False)
+  assert vals[0].tolist() == [1, 11]
+  # t=1: same chunk, entry h=1 -> window slot 1 (current frame at t=0, valid) = 100 + 1 + 1000
+  assert vals[1].tolist() == [1101, 1111]
+  # t=2: replan; window = frames (t=1, t=2), both valid: h0 -> slot 0 = frame of t=1
+  assert vals[2].tolist() == [1002, 1012]
+  assert vals[3].tolist() == [1103, 1113]
+  with pytest.raises(ValueError, match="frames are"):
+    pol.act(carry, {**frames(0), "image_primary": np.zeros((2, 8, 8, 3), np.uint8)},
+            jax.random.PRNGKey(0))
+  with pytest.raises(ValueError, match="actions_per_chunk"):
+    OctoPolicy(FakeModule(), {}, {}, mean, std, window=2, action_horizon=4, action_dim=7,
+               image_shapes=shapes, actions_per_chunk=5)
+
+
+@pytest.mark.slow
+def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
+  pytest.importorskip("mjx_octo.envs")
+  from test_dataset import random_teacher
+  from train import octo_ft
+  from train.collect_demos import main as collect_demos
+
+  cache = tmp_path_factory.getbasetemp() / "ft_xla"
+  octo_ft.enable_compile_cache(str(cache))
+  teacher = random_teacher(tmp_path / "teacher")
+  collect_demos(["--teacher", str(teacher), "--num-episodes", "2", "--num-steps", "4",
+                 "--out", str(tmp_path / "data"), "--keep-failures", "--num-workers", "1",
+                 "--seed", "0", "--no-progress", "--no-fsync"])
+  micro_model_preset(tmp_path / "micro.json")
+  res = octo_ft.main(micro_run_args(tmp_path, **{
+      "num-steps": 2, "batch-size": 2, "checkpoint-every": 2, "num-envs": 2, "eval-max-steps": 3,
+      "eval-every": 1,
+      "video-episodes": 1, "render-workers": 1, "compile-cache": cache}))
+  run = tmp_path / "run"
+  assert res["status"] == "done" and res["steps"] == 2
+  assert res["init"].startswith("no pretrained weights: training from scratch")
+  assert res["final_eval"]["episodes"] == 2 and 0.0 <= res["final_eval"]["success_rate"] <= 1.0
+  assert [e["step"] for e in res["evals"]] == [1, 2]  # every E steps, and at the end
+  doc = json.loads((run / "eval" / "step_0000002.json").read_text())
+  ep = doc["episodes"][0]
+  assert set(ep) >= {"start_distance", "result", "steps", "final_distance"}
+  assert ep["result"] in ("SUCCESS", "TIMEOUT") and 1 <= ep["steps"] <= 3
+  video = Path(res["video"])
+  assert video.exists() and video.stat().st_size > 0 and video.suffix in (".mp4", ".gif")
+  assert json.loads((run / "results.json").read_text())["status"] == "done"
+  rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["loss"]) for r in rows)
+  assert (run / "tb").is_dir() and any((run / "tb").iterdir())
+
+  # the run as train.eval sees it: loader, checkpoint lister, and the export
+  from mjx_octo.evaluation.policies import build_policy, list_checkpoints
+  from mjx_octo.octo import OctoModel
+  assert [c["step"] for c in list_checkpoints("octo", str(run))] == [2]
+  pol = build_policy("octo", str(run / "checkpoints" / "2"))
+  exported = OctoModel.load_pretrained(run / "export")
+  assert exported.dataset_statistics["action"]["mean"].shape == (7,)
+  flat = lambda t: {jax.tree_util.keystr(p): np.asarray(x) for p, x in
+                    jax.tree_util.tree_leaves_with_path(t)}
+  a, b = flat(pol.params), flat(exported.params)
+  assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+  carry = pol.init_carry(2)
+  obs = {"state": np.zeros((2, 20), np.float32),
+         "image_primary": np.zeros((2, 256, 256, 3), np.uint8),
+         "image_wrist": np.zeros((2, 128, 128, 3), np.uint8)}
+  carry, action = pol.act(carry, obs, jax.random.PRNGKey(0))
+  assert action.shape == (2, 7) and np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1)
+
+
+def test_pretrained_official_checkpoint_head_swapped(tmp_path, tmp_path_factory, octo_reference):
+  """--pretrained with the official tiny checkpoint: backbone copied, head fresh, T5 frozen."""
+  import flax.traverse_util as tu
+
+  from mjx_octo.finetune.checkpointing import read_frozen
+  from mjx_octo.octo import checkpoint as octo_ckpt
+  from test_finetune_data import write_tiny_dataset
+  from train import octo_ft
+
+  write_tiny_dataset(tmp_path / "data", size=64)  # the checkpoint's 64 / 32 px cameras
+  ckpt = octo_reference / "tiny_ckpt"
+  res = octo_ft.main(micro_run_args(tmp_path, **{
+      "pretrained": ckpt, "num-steps": 2,
+      "compile-cache": tmp_path_factory.getbasetemp() / "ft_xla"}))
+  assert res["status"] == "done"
+  assert res["init"].startswith(f"--pretrained {ckpt}: backbone loaded, action head swapped")
+  assert "copied 91, reinitialised 27" in res["init"]
+  raw, _ = octo_ckpt.read_params(ckpt)
+  want = {k: v for k, v in tu.flatten_dict(raw, sep="/").items() if "hf_model" in k}
+  got = tu.flatten_dict(read_frozen(tmp_path / "run" / "model"), sep="/")
+  assert want.keys() == got.keys() and all(np.array_equal(want[k], got[k]) for k in want)
