@@ -2,7 +2,7 @@
 
   python bench/bench_finetune.py --presets octo_base,octo_small,octo_tiny --batch-sizes 16,256 \
       --out runs/bench/finetune.json
-  python bench/bench_finetune.py --quick        # CPU smoke: octo_tiny, 64/32 px, batch 2
+  python bench/bench_finetune.py --quick        # CPU: octo_cpu, 256/128 px frames, batch 8
 
 What is timed is exactly what ``python -m train.octo_ft`` runs: the jitted step of
 ``mjx_octo.finetune.step`` (window sampling from the images on the device, augmentation,
@@ -51,7 +51,7 @@ class BenchFinetuneConfig:
   attention_impl: str = "auto"
   remat: bool = False
   peak_tflops: float = 989.0  # H100 SXM bf16 dense
-  quick: bool = False  # CPU smoke: octo_tiny, 64 px, batch 2, 3 steps
+  quick: bool = False  # CPU: octo_cpu (frames resized 256 -> 64 in the step), batch 8, 20 steps
   out: str | None = None  # JSON with every number
 
 
@@ -100,6 +100,7 @@ def bench_one(preset: str, batch: int, args: BenchFinetuneConfig, arrays: Any) -
   from mjx_octo.finetune.config import FinetuneConfig
   from mjx_octo.finetune.optim import make_optimizer, split_frozen
   from mjx_octo.finetune.policy import make_tasks
+  from mjx_octo.finetune.resize import image_sizes_of
   from mjx_octo.finetune.state import create_state
   from mjx_octo.finetune.step import compute_dtype, jit_step, make_train_step, scan_steps
   from train import octo_ft
@@ -126,7 +127,7 @@ def bench_one(preset: str, batch: int, args: BenchFinetuneConfig, arrays: Any) -
   tasks = jax.device_put(make_tasks(model, cfg.instruction), rep)
   step = make_train_step(model.module, tx, schedule, batch_size=batch, window=cfg.window,
                          horizon=cfg.action_horizon, augment=cfg.augment, mesh=mesh,
-                         frozen_keys=frozen)
+                         frozen_keys=frozen, image_sizes=image_sizes_of(model.example_batch))
   k = max(1, args.steps_per_call)
   fn = jit_step(scan_steps(step, k) if k > 1 else step, mesh)
   t0 = time.perf_counter()
@@ -164,8 +165,8 @@ def bench_one(preset: str, batch: int, args: BenchFinetuneConfig, arrays: Any) -
 def main(argv: list[str] | None = None) -> list[dict]:
   args = cli(BenchFinetuneConfig, argv, description=__doc__)
   if args.quick:
-    args = dataclasses.replace(args, presets="octo_tiny", batch_sizes="2", steps=3,
-                               image_size=64, num_frames=200)
+    args = dataclasses.replace(args, presets="octo_cpu", batch_sizes="8", steps=20,
+                               image_size=256, num_frames=200)
   import jax
 
   arrays = synthetic_arrays(args.num_frames, args.image_size)

@@ -1,33 +1,33 @@
-# One device call that measures every GPU figure we owe, stage by stage, each under its own
-# time limit so a failure or overrun in one stage still leaves the others' numbers.
-# Usage on the device: source bench/device_env.sh && bash bench/gpu_all.sh
-# Writes logs and JSON under $OUT (tarred where a stage makes many files) and prints a table last.
+# One device call that measures the GPU figures we owe, stage by stage, each under its own
+# time limit, so a failure or overrun in one stage still leaves the others' numbers.
+# Usage on the device:  source bench/device_env.sh && bash bench/gpu_all.sh
+# Everything lands in /tmp/run and is tarred (without the image dataset) into $OUT/all.tgz
+# after every stage; the stage table and key lines are printed last.
 set -u
 T0=$(date +%s)
-left() { echo $(( ${DEADLINE:-560} - ($(date +%s) - T0) )); }
+R=/tmp/run; mkdir -p $R/logs
+left() { echo $(( ${DEADLINE:-570} - ($(date +%s) - T0) )); }
+pack() { tar czf $OUT/all.tgz -C $R --exclude=demos --exclude='*.npy' . 2>/dev/null; }
 stage() {  # stage NAME SECONDS CMD...
   local name=$1 secs=$2; shift 2
   local l; l=$(left); (( secs > l )) && secs=$l
-  if (( secs < 20 )); then echo "[gpu_all] skip $name (time)"; echo "$name skipped" >> $OUT/stages.txt; return; fi
+  if (( secs < 25 )); then echo "$name skipped (time)" | tee -a $R/stages.txt; return; fi
   echo "[gpu_all] === $name (limit ${secs}s) ==="
   local s=$(date +%s)
-  timeout "$secs" "$@" > "$OUT/$name.log" 2>&1; local rc=$?
-  echo "$name rc=$rc ${secs}s-limit took=$(( $(date +%s) - s ))s" | tee -a $OUT/stages.txt
-  tail -n 12 "$OUT/$name.log"
+  timeout "$secs" "$@" > "$R/logs/$name.log" 2>&1; local rc=$?
+  echo "$name rc=$rc limit=${secs}s took=$(( $(date +%s) - s ))s" | tee -a $R/stages.txt
+  tail -n 8 "$R/logs/$name.log"; pack
 }
-R=/tmp/run; mkdir -p $R
-stage env 60 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $OUT/bench_env.json
-stage sac 150 python3 -m train.sac_brax --preset sac_default --out $R/sac
-tar czf $OUT/teacher.tgz -C $R sac 2>/dev/null
-stage demos 110 python3 -m train.collect_demos --preset demos_default --teacher $R/sac --out $R/demos \
+stage env 60 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
+stage sac 120 python3 -m train.sac_brax --preset sac_default --out $R/sac
+stage demos 100 python3 -m train.collect_demos --preset demos_default --teacher $R/sac --out $R/demos \
   --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
-cp $R/contact_sheet.png $OUT/ 2>/dev/null
-stage octo 150 python3 bench/bench_octo.py --presets octo_base,octo_small --time-budget-s 120 --out $OUT/bench_octo.json
-[ -n "${FT_STEPS:-}" ] && stage ft 200 python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
+stage ft_bench 130 python3 bench/bench_finetune.py --presets octo_base,octo_small,octo_tiny --batch-sizes 16 \
+  --steps 200 --steps-per-call 10 --out $R/bench_ft.json
+stage octo 130 python3 bench/bench_octo.py --presets octo_base --time-budget-s 100 --out $R/bench_octo.json
+stage render 60 python3 bench/bench_render.py --backend egl --workers 1,4,16 --out $R/bench_render.json
+[ -n "${FT_STEPS:-}" ] && stage ft 300 python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model octo_small --num-steps $FT_STEPS --num-envs 256 --out $R/ft
-tar czf $OUT/logs.tgz -C $R --exclude='*.npy' --exclude='demos' . 2>/dev/null
-echo; echo "[gpu_all] stages:"; cat $OUT/stages.txt
-grep -hE "control steps/s|^ +[0-9]+ +200" $OUT/env.log | tail -4
-grep -hiE "solved|success" $OUT/sac.log | tail -4
-tail -3 $OUT/demos.log
-tail -25 $OUT/octo.log
+pack
+echo; echo "[gpu_all] stages:"; cat $R/stages.txt
+for f in env sac demos ft_bench octo render; do echo "--- $f"; tail -n 14 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

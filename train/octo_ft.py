@@ -8,6 +8,9 @@
 Everything is checked before training: the dataset against the model (action dim,
 cameras and their shapes), a ``--pretrained`` checkpoint's cameras, and a checkpoint
 in ``--out`` being resumed. Rerunning the same command resumes from ``--out``.
+The model's input image sizes are its own (the preset's ``resize_size``, or the
+checkpoint's example batch); dataset frames of other sizes are resized on the device
+in the train step, and the eval policy resizes rendered frames the same way.
 
 Outputs (``--out``): ``config.json`` (this run), ``model/`` (model config, example
 batch, action statistics), ``checkpoints/<step>`` (orbax train states),
@@ -39,6 +42,7 @@ from mjx_octo.finetune import data as data_lib
 from mjx_octo.finetune import parallel
 from mjx_octo.finetune.config import FinetuneConfig
 from mjx_octo.finetune.optim import count_params, make_optimizer, merge_frozen, split_frozen
+from mjx_octo.finetune.resize import ResizeError, check_resizable, describe, image_sizes_of
 from mjx_octo.finetune.state import TrainState, create_state, step_keys
 from mjx_octo.finetune.step import compute_dtype, jit_step, make_train_step, scan_steps
 
@@ -66,9 +70,30 @@ def _tokenizer_cameras(model_config: Mapping[str, Any]) -> dict[str, list[str]]:
   return out
 
 
+def model_input_shapes(cfg: FinetuneConfig, base: Mapping[str, Any] | None = None,
+                       pre_batch: Mapping[str, Any] | None = None
+                       ) -> dict[str, tuple[int, ...]]:
+  """{"image_<cam>": (H, W, C)} the model reads: a ``--pretrained`` checkpoint's example batch
+  (its sizes fix the token counts), else the preset's ``resize_size`` (256/128 by default)."""
+  from mjx_octo.octo import load_config
+  from mjx_octo.octo import checkpoint as octo_ckpt
+  from mjx_octo.octo.presets import resize_sizes
+
+  if cfg.pretrained:
+    return image_sizes_of(pre_batch if pre_batch is not None
+                          else octo_ckpt.read_example_batch(cfg.pretrained))
+  base = base if base is not None else load_config(cfg.model)
+  return {f"image_{cam}": (h, w, 3) for cam, (h, w) in resize_sizes(base).items()}
+
+
 def model_config_for(cfg: FinetuneConfig, base: Mapping[str, Any], arrays: data_lib.DemoArrays,
-                     where: str) -> dict[str, Any]:
-  """``base`` (a preset or a pretrained config) fitted to this run: cameras, sizes, window, head."""
+                     where: str, model_shapes: Mapping[str, Sequence[int]] | None = None
+                     ) -> dict[str, Any]:
+  """``base`` (a preset or a pretrained config) fitted to this run: cameras, window, head.
+
+  Image sizes stay the model's (``model_shapes``, default ``model_input_shapes``): the
+  dataset's frames are resized to them in the step, logged once per camera.
+  """
   config = copy.deepcopy(dict(base))
   model = config["model"]
   cams = {f"image_{c}" for c in cfg.cameras}
@@ -100,7 +125,17 @@ def model_config_for(cfg: FinetuneConfig, base: Mapping[str, Any], arrays: data_
     raise InputMismatch(f"{where}: --window {cfg.window} exceeds the model's max_horizon "
                         f"{model.get('max_horizon')}")
   config["window_size"] = cfg.window
-  sizes = {k[len("image_"):]: list(v[:2]) for k, v in arrays.image_shapes().items()}
+  if model_shapes is None:
+    model_shapes = model_input_shapes(cfg, base)
+  sizes = {}
+  for k, shape in arrays.image_shapes().items():
+    model = tuple(model_shapes.get(k, shape))
+    try:
+      check_resizable(k, shape, model, where)
+    except ResizeError as e:
+      raise InputMismatch(str(e)) from None
+    sizes[k[len("image_"):]] = list(model[:2])
+    log.info("images: %s", describe(k, shape, model))
   config.setdefault("dataset_kwargs", {}).setdefault("frame_transform_kwargs", {})[
       "resize_size"] = sizes
   config["finetune"] = {"instruction": cfg.instruction, "cameras": list(cfg.cameras),
@@ -120,13 +155,15 @@ def check_dataset(arrays: data_lib.DemoArrays, cfg: FinetuneConfig, where: str) 
 
 def check_pretrained_cameras(pre_batch: Mapping[str, Any], arrays: data_lib.DemoArrays,
                              where: str) -> None:
-  """A pretrained model's image sizes fix its token counts: the dataset must match them."""
-  obs = pre_batch["observation"]
+  """A pretrained model's image sizes fix its token counts; dataset frames of other heights
+  and widths are resized to them, but a camera no resize can fit (rank, channels) is refused."""
+  model = image_sizes_of(pre_batch)
   for k, shape in arrays.image_shapes().items():
-    if k in obs and tuple(np.shape(obs[k])[2:]) != tuple(shape):
-      raise InputMismatch(f"{where}: {k} is {tuple(np.shape(obs[k])[2:])} in the checkpoint's "
-                          f"example_batch.msgpack but {tuple(shape)} in the dataset; render the "
-                          f"dataset at the checkpoint's sizes")
+    if k in model:
+      try:
+        check_resizable(k, shape, model[k], f"{where}/example_batch.msgpack")
+      except ResizeError as e:
+        raise InputMismatch(f"{e} (the dataset's frames)") from None
 
 
 def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
@@ -142,7 +179,8 @@ def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
     pre_config = octo_ckpt.read_config(cfg.pretrained)
     pre_batch = octo_ckpt.read_example_batch(cfg.pretrained)
     check_pretrained_cameras(pre_batch, arrays, where)
-    config = model_config_for(cfg, pre_config, arrays, where)
+    config = model_config_for(cfg, pre_config, arrays, where,
+                              model_input_shapes(cfg, pre_config, pre_batch))
     batch = make_example_batch(config, window_size=cfg.window)
     model, report = swap_head(cfg.pretrained, config, batch, reinit=("heads_action/*",), rng=rng,
                               dataset_statistics=dict(statistics), dtype=dtype,
@@ -207,11 +245,19 @@ def frozen_fingerprint(frozen: Any) -> list[float]:
   return [float(jnp.sum(jnp.square(jnp.asarray(x, jnp.float32)))) for x in leaves]
 
 
-def run_meta(cfg: FinetuneConfig, arrays: data_lib.DemoArrays) -> dict[str, Any]:
-  """What a checkpoint records about its run (``check_meta`` compares it on resume)."""
+def run_meta(cfg: FinetuneConfig, arrays: data_lib.DemoArrays,
+             model_shapes: Mapping[str, Sequence[int]] | None = None) -> dict[str, Any]:
+  """What a checkpoint records about its run (``check_meta`` compares it on resume).
+
+  ``image_shapes`` are the model's input shapes (structural: they fix the token counts);
+  ``dataset_image_shapes`` only earn a note when they change (frames are resized).
+  """
+  data_shapes = arrays.image_shapes()
+  model_shapes = dict(model_shapes or {})
   return {"action_dim": arrays.action_dim, "action_horizon": cfg.action_horizon,
           "window": cfg.window, "cameras": list(cfg.cameras),
-          "image_shapes": {k: list(v) for k, v in arrays.image_shapes().items()},
+          "image_shapes": {k: list(model_shapes.get(k, v)) for k, v in data_shapes.items()},
+          "dataset_image_shapes": {k: list(v) for k, v in data_shapes.items()},
           "model": cfg.pretrained or cfg.model, "seed": cfg.seed, "batch_size": cfg.batch_size,
           "num_frames": arrays.num_frames, "dataset": str(cfg.dataset),
           "optim": dataclasses.asdict(cfg.optim)}
@@ -339,7 +385,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   except ValueError as e:
     raise InputMismatch(str(e)) from e
   check_dataset(arrays, cfg, str(ds.path))
-  meta = run_meta(cfg, arrays)
+  meta = run_meta(cfg, arrays, model_input_shapes(cfg))
   ck = ckpt_lib.Checkpointer(out / "checkpoints", keep=cfg.keep)
   resume_step = ck.latest_step()
   if resume_step is not None:
@@ -398,7 +444,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   # ---- step programs
   train_step = make_train_step(model.module, tx, schedule, batch_size=cfg.batch_size,
                                window=cfg.window, horizon=cfg.action_horizon, augment=cfg.augment,
-                               mesh=mesh, frozen_keys=frozen_keys)
+                               mesh=mesh, frozen_keys=frozen_keys,
+                               image_sizes=image_sizes_of(model.example_batch))
   single = jit_step(train_step, mesh)
   k = cfg.steps_per_call
   multi = jit_step(scan_steps(train_step, k), mesh) if k > 1 else None

@@ -1,14 +1,15 @@
 """Octo as a closed-loop Policy (docs/CONTRACTS.md), and its loaders for ``train.eval``.
 
-Per control step, for all N envs at once, one jitted call: push the rendered frames
-into each env's history window (the first frame of an episode fills the window, the
-padded slots masked by ``timestep_pad_mask``, exactly as in training), run the
-transformer and the diffusion sampler (a ``lax.scan``), denormalise with the
-dataset's mean/std, and convert radians to env units (/ ACTION_SCALE, clipped to
-[-1, 1]). With ``actions_per_chunk = k`` a chunk is sampled every k steps and its
-actions are executed in turn. The program takes the params as an argument and is
-cached per (module, shapes), so the evals during training and every checkpoint of a
-run share one compile.
+Per control step, for all N envs at once, one jitted call: resize the rendered frames
+to the model's input sizes with the train step's function (``mjx_octo.finetune.resize``;
+no op when they already match), push them into each env's history window (the first
+frame of an episode fills the window, the padded slots masked by ``timestep_pad_mask``,
+exactly as in training), run the transformer and the diffusion sampler (a ``lax.scan``),
+denormalise with the dataset's mean/std, and convert radians to env units
+(/ ACTION_SCALE, clipped to [-1, 1]). With ``actions_per_chunk = k`` a chunk is sampled
+every k steps and its actions are executed in turn. The program takes the params as an
+argument and is cached per (module, shapes), so the evals during training and every
+checkpoint of a run share one compile.
 
 Loaders: ``octo`` (a finetune run dir, one of its ``checkpoints/<step>`` dirs, or an
 exported octo-layout dir) and ``octo-zero-shot`` (pretrained backbone, fresh head).
@@ -24,6 +25,8 @@ from typing import Any, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mjx_octo.finetune.resize import check_resizable, describe, image_sizes_of, resize_cameras
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +59,8 @@ def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...]):
 
   def act(params, tasks, stats, carry, images, key):
     t = carry["t"]
+    sizes = {c: carry["hist"][c].shape[2:] for c in cams}  # the model's (H, W, 3)
+    images = resize_cameras(images, sizes)
     hist = {}
     for cam in cams:
       img = images[cam]
@@ -91,6 +96,8 @@ class OctoPolicy:
 
   The carry counts steps since ``init_carry``: all N episodes start together, as the
   closed-loop runner runs them (one episode per env; finished envs are frozen).
+  ``image_shapes`` are the model's input sizes; frames of another height/width (the
+  renderer's, at the dataset's sizes) are resized in the jitted call, as in training.
   """
 
   needs_images = True
@@ -119,6 +126,7 @@ class OctoPolicy:
     self.info = {"params": _param_count(params), "input": "+".join(cams), "training": "",
                  **dict(info or {})}
     self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)))
+    self._resize_logged: set[str] = set()
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
     hist = {c: jnp.zeros((num_envs, self.window, *s), jnp.uint8)
@@ -133,9 +141,13 @@ class OctoPolicy:
         raise KeyError(f"OctoPolicy: obs lacks {cam!r} (has {sorted(obs)}); the model reads "
                        f"{sorted(self.image_shapes)}")
       img = obs[cam]
-      if tuple(img.shape[1:]) != shape:
-        raise ValueError(f"OctoPolicy: obs[{cam!r}] frames are {tuple(img.shape[1:])}, the model "
-                         f"was built for {shape}; render at the model's camera sizes")
+      frames = tuple(np.shape(img)[1:])
+      if frames != shape:
+        check_resizable(cam, frames, shape, "OctoPolicy")  # ResizeError (a ValueError)
+        if cam not in self._resize_logged:
+          self._resize_logged.add(cam)
+          log.info("OctoPolicy: %s (resized in the jitted call, as in training)",
+                   describe(cam, frames, shape, source="rendered"))
       images[cam] = jnp.asarray(img, jnp.uint8)
     return self._act(self.params, self.tasks, self.stats, carry, images, key)
 
@@ -177,8 +189,8 @@ def make_tasks(model: Any, instruction: str) -> dict[str, Any]:
 
 
 def image_shapes_of(model: Any) -> dict[str, tuple[int, ...]]:
-  obs = model.example_batch["observation"]
-  return {k: tuple(np.shape(v)[2:]) for k, v in obs.items() if k.startswith("image_")}
+  """The model's input image sizes {"image_<cam>": (H, W, 3)} (its example batch fixes them)."""
+  return image_sizes_of(model.example_batch)
 
 
 def head_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from mjx_octo.finetune.augment import augment_images
 from mjx_octo.finetune.config import AugmentConfig
 from mjx_octo.finetune.data import DeviceData, assemble_batch, sample_window_index
 from mjx_octo.finetune.optim import TRAINABLE, merge_frozen, param_labels
+from mjx_octo.finetune.resize import resize_cameras
 from mjx_octo.finetune.state import TrainState, step_keys
 
 Metrics = dict[str, jax.Array]
@@ -75,13 +76,17 @@ def octo_loss(module: nn.Module, params: Any, batch: Mapping[str, Any], tasks: A
 def make_train_step(module: nn.Module, tx: optax.GradientTransformation,
                     schedule: optax.Schedule, *, batch_size: int, window: int, horizon: int,
                     augment: AugmentConfig, mesh: Mesh,
-                    frozen_keys: tuple[str, ...]) -> StepFn:
+                    frozen_keys: tuple[str, ...],
+                    image_sizes: Mapping[str, Any] | None = None) -> StepFn:
   """``train_step(state, frozen, data, tasks, images=None) -> (state, metrics)``, not jitted.
 
   ``state.params`` holds the trainable params; ``frozen`` (T5, ...) is a separate
   argument, never donated, differentiated or updated, so it costs the step nothing.
   ``images`` ({camera: (B, W, H, W, 3) u8}) are the host-prefetched frames of this
-  step; None means gather them from ``data.images`` on the device.
+  step; None means gather them from ``data.images`` on the device. ``image_sizes``
+  ({camera: (h, w[, c])}, the model's input sizes) resizes the gathered dataset frames
+  on the device before augmentation, with the eval policy's function
+  (``mjx_octo.finetune.resize``); cameras already at size are untouched.
   """
 
   def loss_fn(params, frozen, batch, tasks, key):
@@ -97,6 +102,7 @@ def make_train_step(module: nn.Module, tx: optax.GradientTransformation,
       images = parallel.constrain_batch(dict(images), mesh)
     batch = parallel.constrain_batch(assemble_batch(data, wi, images), mesh)
     cams = {k: v for k, v in batch["observation"].items() if k.startswith("image_")}
+    cams = resize_cameras(cams, image_sizes)
     batch["observation"].update(augment_images(k_aug, cams, augment))
     tasks_b = parallel.constrain_batch(broadcast_tasks(tasks, batch_size), mesh)
     (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(

@@ -2,8 +2,10 @@
 
 The official code calls ``AutoConfig.from_pretrained(encoder)``. We look, in order, at: the string
 as a directory or JSON file; ``<dir>/<encoder>/config.json`` for each dir in the explicit list and
-in ``$MJX_OCTO_HF_CONFIGS`` (os.pathsep-separated); the built-in ``t5-base`` values; and, when
-loading a checkpoint, the shapes of the stored T5 params (``t5_config_from_params``).
+in ``$MJX_OCTO_HF_CONFIGS`` (os.pathsep-separated), then in the package's own ``hf_configs/``
+(shipped small configs such as ``t5-tiny``, used by ``configs/octo_cpu.json``); the built-in
+``t5-base`` values; and, when loading a checkpoint, the shapes of the stored T5 params
+(``t5_config_from_params``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import numpy as np
 
 ENV_DIRS = "MJX_OCTO_HF_CONFIGS"
 KNOWN_T5_BASE = ("t5-base", "google-t5/t5-base")
+# HF configs shipped as package data (pyproject.toml), found by name after the user's dirs.
+PACKAGE_DIR = Path(__file__).resolve().parent / "hf_configs"
 
 
 def _t5_module() -> Any:
@@ -30,8 +34,10 @@ def _t5_module() -> Any:
 
 
 def search_dirs(extra: Optional[Sequence[str | os.PathLike]] = None) -> list[Path]:
+  """Explicit dirs, then ``$MJX_OCTO_HF_CONFIGS``, then the package's shipped configs."""
   dirs = [Path(d) for d in (extra or [])]
   dirs += [Path(d) for d in os.environ.get(ENV_DIRS, "").split(os.pathsep) if d]
+  dirs.append(PACKAGE_DIR)
   return dirs
 
 

@@ -30,10 +30,11 @@ def load_config(name_or_path: str) -> dict[str, Any]:
   return {k: v for k, v in config.items() if not k.startswith("_")}
 
 
-def _resize(config: Mapping[str, Any]) -> dict[str, tuple[int, int]]:
+def resize_sizes(config: Mapping[str, Any]) -> dict[str, tuple[int, int]]:
+  """{camera: (H, W)} the model's images have: ``resize_size``, else the 256/128 defaults."""
   sizes = (config.get("dataset_kwargs", {}).get("frame_transform_kwargs", {})
            .get("resize_size", {}))
-  return {k: tuple(v) for k, v in {**DEFAULT_RESIZE, **sizes}.items()}
+  return {k: tuple(int(d) for d in v) for k, v in {**DEFAULT_RESIZE, **sizes}.items()}
 
 
 def make_example_batch(config: Mapping[str, Any], batch_size: int = 1,
@@ -47,7 +48,7 @@ def make_example_batch(config: Mapping[str, Any], batch_size: int = 1,
   model = config["model"]
   b = int(batch_size)
   w = int(window_size or config.get("window_size", 2))
-  sizes = _resize(config)
+  sizes = resize_sizes(config)
   obs: dict[str, Any] = {"pad_mask_dict": {}}
   task: dict[str, Any] = {"pad_mask_dict": {}}
   for name, spec in model["observation_tokenizers"].items():
