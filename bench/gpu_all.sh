@@ -20,12 +20,13 @@ stage() {  # stage NAME SECONDS CMD...
 }
 stage env 60 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
 stage sac 120 python3 -m train.sac_brax --preset sac_default --out $R/sac
-stage demos 100 python3 -m train.collect_demos --preset demos_default --teacher $R/sac --out $R/demos \
+TEACHER=$R/sac; [ -f $R/sac/teacher/network.json ] || TEACHER=mjx_octo/pretrained/teacher_sac
+stage demos 100 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER --out $R/demos \
   --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
 stage ft_bench 130 python3 bench/bench_finetune.py --presets octo_base,octo_small,octo_tiny --batch-sizes 16 \
   --steps 200 --steps-per-call 10 --out $R/bench_ft.json
 stage octo 130 python3 bench/bench_octo.py --presets octo_base --time-budget-s 100 --out $R/bench_octo.json
-stage render 60 python3 bench/bench_render.py --backend egl --workers 1,4,16 --out $R/bench_render.json
+stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 --out $R/bench_render.json
 [ -n "${FT_STEPS:-}" ] && stage ft 300 python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model octo_small --num-steps $FT_STEPS --num-envs 256 --out $R/ft
 pack

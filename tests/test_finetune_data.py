@@ -172,8 +172,12 @@ def test_crop_full_box_is_identity_and_jitter_neutral_is_identity():
 # (test_finetune_resume / _parallel / _e2e import these: one micro model and dataset recipe)
 
 
-def micro_model_preset(path, t5_dir=None):
-  """A CPU-sized Octo preset: configs/octo_tiny.json shrunk (width 32, 1 layer, 1-layer T5)."""
+def micro_model_preset(path, t5_dir=None, sizes=(32, 16)):
+  """A CPU-sized Octo preset: configs/octo_tiny.json shrunk (width 32, 1 layer, 1-layer T5).
+
+  Its model inputs are ``sizes`` (primary, wrist) px, ``write_tiny_dataset``'s default sizes:
+  larger datasets (the 256/128 demos) are resized in the step.
+  """
   import json
   from pathlib import Path
 
@@ -194,6 +198,8 @@ def micro_model_preset(path, t5_dir=None):
     tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
   m["task_tokenizers"]["language"]["kwargs"]["encoder"] = str(t5)
   m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
+  cfg["dataset_kwargs"]["frame_transform_kwargs"]["resize_size"] = {
+      "primary": [sizes[0], sizes[0]], "wrist": [sizes[1], sizes[1]]}
   path.write_text(json.dumps(cfg))
   return path
 

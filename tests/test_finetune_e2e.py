@@ -85,8 +85,16 @@ def test_policy_history_window_chunks_and_units():
   # t=2: replan; window = frames (t=1, t=2), both valid: h0 -> slot 0 = frame of t=1
   assert vals[2].tolist() == [1002, 1012]
   assert vals[3].tolist() == [1103, 1113]
-  with pytest.raises(ValueError, match="frames are"):
-    pol.act(carry, {**frames(0), "image_primary": np.zeros((2, 8, 8, 3), np.uint8)},
+  # frames of another size are resized to the model's (8x8 -> 4x4 area average); other
+  # channel counts cannot be
+  big = np.zeros((2, 8, 8, 3), np.uint8)
+  big[:, :2, :2, 0] = 40
+  carry2, a = pol.act(pol.init_carry(2), {**frames(0), "image_primary": big},
+                      jax.random.PRNGKey(0))
+  assert carry2["hist"]["image_primary"].shape == (2, 2, 4, 4, 3)
+  assert np.all(np.asarray(carry2["hist"]["image_primary"])[:, :, 0, 0, 0] == 40)
+  with pytest.raises(ValueError, match="channels"):
+    pol.act(carry, {**frames(0), "image_primary": np.zeros((2, 4, 4, 4), np.uint8)},
             jax.random.PRNGKey(0))
   with pytest.raises(ValueError, match="actions_per_chunk"):
     OctoPolicy(FakeModule(), {}, {}, mean, std, window=2, action_horizon=4, action_dim=7,
@@ -155,7 +163,7 @@ def test_pretrained_official_checkpoint_head_swapped(tmp_path, tmp_path_factory,
   from test_finetune_data import write_tiny_dataset
   from train import octo_ft
 
-  write_tiny_dataset(tmp_path / "data", size=64)  # the checkpoint's 64 / 32 px cameras
+  write_tiny_dataset(tmp_path / "data", size=128)  # resized to the checkpoint's 64 / 32 px
   ckpt = octo_reference / "tiny_ckpt"
   res = octo_ft.main(micro_run_args(tmp_path, **{
       "pretrained": ckpt, "num-steps": 2,

@@ -154,18 +154,25 @@ def test_mismatched_inputs_fail_before_training(work, straight, tmp_path):
   with pytest.raises(SystemExit, match="action_dim 6 but the dataset's actions are 7-dim"):
     octo_ft.main(args(work, tmp_path / "o1", model=tmp_path / "micro6.json"))
   assert not (tmp_path / "o1" / "metrics.jsonl").exists()
-  # resuming a checkpoint trained on other camera sizes, or another action chunk
-  write_tiny_dataset(tmp_path / "d16", size=16)
+  # resuming a checkpoint with a model of other input sizes, or another action chunk (a dataset
+  # of other sizes is not structural: its frames are resized to the model's)
+  micro_model_preset(tmp_path / "micro16.json", sizes=(16, 8))
   with pytest.raises(SystemExit, match=r"checkpoints/6: checkpoint has image_shapes"):
-    octo_ft.main(args(work, "straight", dataset=tmp_path / "d16", **{"num-steps": 8}))
+    octo_ft.main(args(work, "straight", model=tmp_path / "micro16.json", **{"num-steps": 8}))
   with pytest.raises(SystemExit, match="checkpoint has action_horizon=4 but this run has 2"):
     octo_ft.main(args(work, "straight", **{"num-steps": 8, "action-horizon": 2}))
   with pytest.raises(C.CheckpointMismatch, match="action_dim=7"):
     C.check_meta({"action_dim": 7}, {"action_dim": 6}, "ckpt")
-  # a pretrained checkpoint whose cameras do not match the dataset's
-  with pytest.raises(SystemExit, match="example_batch.msgpack"):
-    octo_ft.main(args(work, tmp_path / "o2", dataset=tmp_path / "d16",
-                      pretrained=straight / "export"))
+  # a pretrained checkpoint whose camera no resize can fit (1 channel): named, before training
+  from mjx_octo.octo import checkpoint as octo_ckpt
+  gray = tmp_path / "gray_export"
+  batch = octo_ckpt.read_example_batch(straight / "export")
+  batch["observation"]["image_wrist"] = batch["observation"]["image_wrist"][..., :1]
+  octo_ckpt.write_metadata(gray, octo_ckpt.read_config(straight / "export"), batch,
+                           octo_ckpt.read_dataset_statistics(straight / "export"))
+  with pytest.raises(SystemExit, match=r"example_batch.msgpack: image_wrist frames have 3 "
+                                       r"channels .* but the model reads 1"):
+    octo_ft.main(args(work, tmp_path / "o2", pretrained=gray))
   # a dataset without the camera the model reads
   with pytest.raises(SystemExit, match="--cameras wants .wrist2."):
     octo_ft.main(args(work, tmp_path / "o3", cameras=["primary", "wrist2"]))

@@ -33,12 +33,12 @@ class PipelineConfig:
   train_teacher: bool = False  # train a fresh (weak) CPU teacher even if one ships
   sac_preset: str = "sac_cpu"
   demos_preset: str = "demos_cpu"
-  num_episodes: int = 24  # demo episodes
+  num_episodes: int = 100  # demo episodes (~3 frames each: the teacher reaches in ~3 steps)
   demo_steps: int = 200  # cap per demo episode
   ft_preset: str = "ft_cpu"
-  ft_steps: int = 300  # finetuning steps for the tiny Octo
+  ft_steps: int = 2000  # finetuning steps for octo_cpu (~0.1-0.15 s each at batch 8 on 2 cores)
   ft_batch: int = 8
-  eval_envs: int = 8  # episodes per policy (same seed, so identical episodes for every policy)
+  eval_envs: int = 16  # episodes per policy (same seed, so identical episodes for every policy)
   eval_seed: int = 1000
   eval_max_steps: int = 200
   gl_backend: str = "osmesa"

@@ -49,7 +49,10 @@ def resize_images(x: jax.Array, size: Sequence[int]) -> jax.Array:
     blocks = x.reshape(*lead, th, fh, tw, fw, c)
     if is_int:
       n = fh * fw
-      s = blocks.astype(jnp.int32).sum(axis=(-4, -2))
+      # uint8 blocks of <= 256 pixels sum in uint16 (4x faster than int32 on CPU); one axis at
+      # a time, which XLA reduces faster than both at once.
+      acc = jnp.uint16 if x.dtype == jnp.uint8 and n * 255 + n // 2 <= 65535 else jnp.int32
+      s = blocks.astype(acc).sum(axis=-2, dtype=acc).sum(axis=-3, dtype=acc)
       return ((s + n // 2) // n).astype(x.dtype)  # exact: round half up, in integers
     return blocks.mean(axis=(-4, -2), dtype=jnp.float32).astype(x.dtype)
   y = jax.image.resize(x.astype(jnp.float32), (*lead, th, tw, c), method="linear",

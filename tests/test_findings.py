@@ -1,0 +1,248 @@
+"""train.findings: overrides -> stage flags, variant validation (fast, no JAX work), the report,
+and one end-to-end run of the finding_cpu_smoke preset (shared dataset, two variants)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from mjx_octo.config import ConfigError, cli
+from mjx_octo.finetune.config import FinetuneConfig
+from train import findings as F
+from train.collect_demos import CollectDemosConfig
+from train.eval import EvalConfig
+
+REPO = Path(__file__).resolve().parents[1]
+PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_cpu_smoke")
+
+
+# ------------------------------------------------------------------ flags
+
+
+def test_flags_lists_bools_nested_none():
+  flags = F.to_flags({"cameras": ["primary"], "remat": True, "bf16": False,
+                      "optim": {"lr": 1e-4, "frozen_keys": []},
+                      "augment": {"enabled": False}, "eval_max_steps": None,
+                      "batch-size": 8, "_doc": "ignored"}, FinetuneConfig, "x.json")
+  assert flags == ["--cameras", "primary", "--remat", "--bf16", "False", "--optim.lr", "0.0001",
+                   "--optim.frozen-keys", "--augment.no-enabled", "--eval-max-steps", "None",
+                   "--batch-size", "8"]
+  # the flags are what the stage's own CLI reads
+  cfg = cli(FinetuneConfig, flags)
+  assert cfg.cameras == ("primary",) and cfg.remat and cfg.bf16 is False
+  assert cfg.optim.lr == 1e-4 and cfg.optim.frozen_keys == () and not cfg.augment.enabled
+  assert cfg.eval_max_steps is None and cfg.batch_size == 8
+  demos = cli(CollectDemosConfig, F.to_flags({"deterministic": False, "fsync": False,
+                                              "num_episodes": 7}, CollectDemosConfig, "d"))
+  assert (demos.deterministic, demos.fsync, demos.num_episodes) == (False, False, 7)
+  ev = cli(EvalConfig, F.to_flags({"deterministic": False, "actions_per_chunk": 2}, EvalConfig,
+                                  "e"))
+  assert ev.deterministic is False and ev.actions_per_chunk == 2
+
+
+def test_flags_unknown_keys_name_where_and_key():
+  with pytest.raises(ConfigError, match=r"my\.json: unknown key 'camras' for FinetuneConfig"):
+    F.to_flags({"camras": ["primary"]}, FinetuneConfig, "my.json")
+  with pytest.raises(ConfigError, match=r"unknown key 'optim\.lrr' for OptimConfig"):
+    F.to_flags({"optim": {"lrr": 1.0}}, FinetuneConfig, "my.json")
+  with pytest.raises(ConfigError, match=r"'optim' is a group of OptimConfig fields"):
+    F.to_flags({"optim": 3}, FinetuneConfig, "my.json")
+  with pytest.raises(ConfigError, match=r"'cameras' is not a group"):
+    F.to_flags({"cameras": {"a": 1}}, FinetuneConfig, "my.json")
+
+
+# ------------------------------------------------------------------ variants
+
+
+def test_check_variants_errors_name_file_and_key():
+  ok = F.check_variants([{"name": "Overhead + wrist", "ft": {"cameras": ["primary", "wrist"]}},
+                         {"name": "deterministic", "demos": {"deterministic": True}}], "p.json")
+  assert [v["slug"] for v in ok] == ["overhead_wrist", "deterministic"]
+  assert ok[1]["demos"] == {"deterministic": True} and ok[1]["ft"] == {}
+  bad = [
+      ([{"name": "a", "finetune": {}}], r"p\.json: variants\[0\]: unknown key 'finetune'"),
+      ([{"ft": {}}], r"variants\[0\]: needs a non-empty string \"name\""),
+      ([{"name": "a", "ft": {"camras": []}}], r"variant 'a': ft: unknown key 'camras'"),
+      ([{"name": "a", "demos": {"num_episode": 3}}],
+       r"variant 'a': demos: unknown key 'num_episode'"),
+      ([{"name": "a", "eval": {"seeds": "0"}}], r"variant 'a': eval: key 'seeds' cannot be "
+                                                r"overridden \(set the top-level 'seeds'"),
+      ([{"name": "a", "ft": {"dataset": "x"}}], r"key 'dataset' cannot be overridden"),
+      ([{"name": "a b"}, {"name": "a-b"}], r"clashes with variant 'a b'"),
+      ([], r"p\.json: no variants"),
+      (["a"], r"variants\[0\]: expected an object"),
+  ]
+  for variants, msg in bad:
+    with pytest.raises(ConfigError, match=msg):
+      F.check_variants(variants, "p.json")
+  with pytest.raises(ConfigError, match=r"p\.json: ft: unknown key 'stepz'"):
+    F.check_variants([{"name": "a"}], "p.json", {"ft": {"stepz": 1}})
+
+
+def test_plan_from_a_preset_file(tmp_path):
+  preset = tmp_path / "mine.json"
+  variants = [{"name": "both", "ft": {"cameras": ["primary", "wrist"]}},
+              {"name": "overhead", "ft": {"cameras": ["primary"]}},
+              {"name": "det", "demos": {"deterministic": True}},
+              {"name": "more", "demos": {"num_episodes": 9}, "eval": {"actions_per_chunk": 2}}]
+  preset.write_text(json.dumps({"variants": variants, "num_episodes": 5, "out": str(tmp_path / "o"),
+                                "seeds": "3,4", "num_envs": 8, "ft": {"log_every": 7}}))
+  cfg = cli(F.FindingsConfig, ["--preset", str(preset), "--ft-steps", "11"])
+  steps = F.plan(cfg)
+  dirs = [s["demos_dir"] for s in steps]
+  assert dirs[0] == dirs[1] and len({dirs[0], dirs[2], dirs[3]}) == 3  # shared when demos match
+  assert dirs[0].name.startswith("n5_stoch_seed0_") and dirs[2].name.startswith("n5_det_seed0_")
+  for s in steps:  # every variant: the same eval seeds and episode count
+    a = s["eval_args"]
+    assert a[a.index("--seeds") + 1] == "3,4" and a[a.index("--num-envs") + 1] == "8"
+    assert a[a.index("--checkpoint") + 1] == str(s["ft_dir"] / "export")
+    f = s["ft_args"]
+    assert f[f.index("--num-steps") + 1] == "11" and f[f.index("--num-envs") + 1] == "0"
+    assert f[f.index("--log-every") + 1] == "7"
+    assert f[f.index("--dataset") + 1] == str(s["demos_dir"])
+  assert steps[1]["ft_args"][-2:] == ["--cameras", "primary"]
+  assert "--actions-per-chunk" in steps[3]["eval_args"]
+  # errors name the preset file; bad values fail in the dry parse, before anything runs
+  preset.write_text(json.dumps({"variants": [{"name": "a", "ft": {"camras": ["primary"]}}]}))
+  with pytest.raises(ConfigError, match=rf"{preset}: variant 'a': ft: unknown key 'camras'"):
+    F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+  preset.write_text(json.dumps({"variants": [{"name": "a", "ft": {"batch_size": "many"}}]}))
+  with pytest.raises(ConfigError, match=rf"{preset}: variant 'a': ft: .*does not parse"):
+    F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+  preset.write_text(json.dumps({"variants": [{"name": "a", "ft": {"window": 0}}]}))
+  with pytest.raises(ConfigError, match=r"--window must be >= 1"):
+    F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_shipped_presets_plan(name):
+  cfg = cli(F.FindingsConfig, ["--preset", name])
+  steps = F.plan(cfg)
+  assert len(steps) >= 2 and cfg.title and cfg.expectation
+  if name != "finding_cpu_smoke":  # GPU scale, as the issue asks
+    assert (cfg.model, cfg.ft_steps, cfg.num_envs, cfg.seeds, cfg.gl_backend) == (
+        "octo_small", 25000, 256, "0,1,2", "egl")
+  if name == "finding_num_demos":
+    assert [s["demos"]["num_episodes"] for s in steps] == [100, 300, 1000, 3000]
+  if name == "finding_cameras":
+    assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
+
+
+# ------------------------------------------------------------------ report pieces
+
+
+def _row(name, loss, successes, episodes=10, mean_steps=12.0):
+  from mjx_octo.evaluation.stats import wilson_interval
+  lo, hi = wilson_interval(successes, episodes)
+  return {"variant": name, "demos": {"episodes": 300, "frames": 900, "mode": "stochastic"},
+          "ft": {"final_loss": loss},
+          "eval": {"pooled": {"rate": successes / episodes, "ci_low": lo, "ci_high": hi,
+                              "successes": successes, "episodes": episodes,
+                              "mean_steps": mean_steps if successes else None}}}
+
+
+def test_final_loss_table_plot_and_note(tmp_path):
+  (tmp_path / "metrics.jsonl").write_text(
+      '{"step": 100, "loss": 0.5}\n{"step": 200, "loss": 0.25}\nnot json\n'
+      '{"step": 300, "loss": NaN}\n')
+  assert F.final_loss(tmp_path) == (0.25, 200)
+  assert F.final_loss(tmp_path / "missing") == (None, None)
+  rows = [_row("overhead only", 0.01, 0), _row("overhead + wrist", 0.05, 9)]
+  table = F.findings_table(rows)
+  lines = table.splitlines()
+  assert len(lines) == 4 and "final train loss" in lines[0]
+  assert "| overhead only " in lines[2] and "0.0100" in lines[2]
+  assert "0.0% [0.0, 27.8] (0/10)" in lines[2]
+  assert "90.0% [59.6, 98.2] (9/10)" in lines[3] and "| 12.0" in lines[3]
+  assert "300 ep, 900 frames, stochastic" in lines[2]
+  note = F.loss_note(rows)
+  assert "Lowest final train loss: 'overhead only'" in note and "does not rank" in note
+  assert "tie" in F.loss_note([_row("a", 0.1, 0), _row("b", 0.2, 0)])
+  png = F.loss_vs_success_plot(rows, tmp_path / "p.png", "t")
+  assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------ end to end
+
+
+def micro_model(path: Path) -> Path:
+  """The smoke preset's model (octo_cpu, else octo_tiny) cut to 1 layer of width 32: the same
+  cameras and input sizes, a fraction of the compile time."""
+  from mjx_octo.octo import load_config
+
+  cfg = load_config("octo_cpu" if (REPO / "configs" / "octo_cpu.json").exists() else "octo_tiny")
+  m = cfg["model"]
+  m["token_embedding_size"] = 32
+  m["transformer_kwargs"].update(num_layers=1, mlp_dim=64, num_attention_heads=2)
+  for tok in m["observation_tokenizers"].values():
+    tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
+  m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
+  path.write_text(json.dumps(cfg))
+  return path
+
+
+@pytest.mark.slow
+def test_cpu_smoke_end_to_end(tmp_path, tmp_path_factory, capsys):
+  """finding_cpu_smoke with the shipped teacher: demos once, two finetunes, two evals, the table."""
+  pytest.importorskip("mjx_octo.envs")
+  assert F.SHIPPED_TEACHER.exists()
+  cache = tmp_path_factory.getbasetemp() / "ft_xla"  # shared with test_finetune_e2e
+  argv = ["--preset", "finding_cpu_smoke", "--out", str(tmp_path / "exp"), "--no-progress",
+          "--model", str(micro_model(tmp_path / "micro.json"))]
+  cfg = cli(F.FindingsConfig, argv)
+  cfg = dataclasses.replace(cfg, ft={**cfg.ft, "compile_cache": str(cache)})
+  doc = F.run(cfg, argv)
+
+  out = tmp_path / "exp"
+  names = ["overhead + wrist", "overhead only"]
+  saved = json.loads((out / "findings.json").read_text())
+  assert [r["variant"] for r in saved["rows"]] == [r["variant"] for r in doc["rows"]] == names
+  # one dataset, made by the first variant and reused by the second
+  d0, d1 = (r["demos"] for r in saved["rows"])
+  assert d0["dir"] == d1["dir"] and (not d0["reused"]) and d1["reused"]
+  assert sorted(p.name for p in (out / "demos").iterdir() if not p.name.startswith(".")) == [
+      Path(d0["dir"]).name]
+  assert d0["episodes"] >= 1 and d0["frames"] >= d0["episodes"] and d0["mode"] == "stochastic"
+  for r in saved["rows"]:
+    assert math.isfinite(r["ft"]["final_loss"]) and r["ft"]["final_loss_step"] == 3
+    p = r["eval"]["pooled"]
+    assert p["episodes"] == 2 and 0 <= p["successes"] <= 2
+    assert 0.0 <= p["ci_low"] <= p["rate"] <= p["ci_high"] <= 1.0
+    assert r["eval"]["seeds"] == [0]
+    assert (Path(r["ft"]["dir"]) / "export").is_dir()
+    assert (Path(r["eval"]["dir"]) / "summary.json").exists()
+  # identical episodes for both variants: same targets and start states
+  eps = [json.loads((Path(r["eval"]["dir"]) / "episodes.json").read_text())["episodes"]
+         for r in saved["rows"]]
+  assert [e["target"] for e in eps[0]] == [e["target"] for e in eps[1]]
+  assert [e["init_qpos"] for e in eps[0]] == [e["init_qpos"] for e in eps[1]]
+  # the table: header, rule, one row per variant; printed last
+  table = saved["table"].splitlines()
+  assert len(table) == 2 + len(names)
+  assert all(table[2 + i].startswith(f"| {n} ") for i, n in enumerate(names))
+  md = (out / "FINDINGS.md").read_text()
+  assert saved["table"] in md and "loss_vs_success.png" in md
+  assert (out / "loss_vs_success.png").read_bytes()[:4] == b"\x89PNG"
+  assert capsys.readouterr().out.rstrip().endswith(table[-1].rstrip())
+
+  # a rerun reuses every finished stage and gives the same table
+  again = F.run(cfg, argv)
+  assert again["table"] == saved["table"] and all(r["demos"]["reused"] for r in again["rows"])
+  assert all(r["timings_s"] == {} for r in again["rows"])
+
+
+def test_stage_reuse_marker(tmp_path):
+  """A finished stage is reused only with the same arguments; other arguments are an error."""
+  stage = tmp_path / "ft"
+  assert not F._stage_done(stage, ["--a", "1"], "export")
+  stage.mkdir()
+  F._mark_done(stage, ["--a", "1"])
+  assert not F._stage_done(stage, ["--a", "1"], "export")  # marker, but no export yet
+  (stage / "export").mkdir()
+  assert F._stage_done(stage, ["--a", "1"], "export")
+  with pytest.raises(ConfigError, match=rf"{stage}: made by earlier arguments .*--fresh"):
+    F._stage_done(stage, ["--a", "2"], "export")

@@ -1,0 +1,589 @@
+"""The seed's findings as one-command experiments: ``python -m train.findings --preset NAME``.
+
+One experiment = one shared teacher and a list of VARIANTS. For each variant, in order:
+
+  demos    ``train.collect_demos`` (a dataset is reused by every variant whose demo settings match)
+  finetune ``train.octo_ft`` with the variant's overrides (``--num-envs 0``: no eval of its own)
+  eval     ``train.eval --policy octo --checkpoint <ft run>/export`` on the experiment's seeds,
+           so every variant is scored on the very same episodes
+
+then one table (variant | demos | final train loss | success ± 95% Wilson CI | mean steps) in
+``OUT/FINDINGS.md`` and ``OUT/findings.json``, a PNG of final train loss against success, and the
+table printed last. The loss sits next to success on purpose: loss is not an eval metric.
+
+A variant is a JSON object of overrides for the stages' own configs (flags of the same name):
+
+  {"name": "overhead only", "demos": {"num_episodes": 300}, "ft": {"cameras": ["primary"]},
+   "eval": {"actions_per_chunk": 2}}
+
+Top-level ``demos`` / ``ft`` / ``eval`` objects apply to every variant (a variant's own
+values win). Variants live in the preset JSON (``configs/finding_*.json``, or ``--preset
+my.json``). Rerunning the same command reuses every finished stage and resumes an
+interrupted finetune; ``--fresh`` starts over. See docs/FINDINGS.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import math
+import re
+import shlex
+import shutil
+import sys
+import time
+import typing
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import tyro
+
+from mjx_octo.config import ConfigError, cli, find_preset, to_dict, write_json
+
+SHIPPED_TEACHER = Path(__file__).resolve().parents[1] / "mjx_octo" / "pretrained" / "teacher_sac"
+STAGES = ("demos", "ft", "eval")
+VARIANT_KEYS = ("name", "note", *STAGES)
+STAGE_FILE = "findings_stage.json"  # the args a finished stage ran with (reuse on rerun)
+# Set by this tool for every variant, or top-level fields of FindingsConfig: not overridable.
+RESERVED = {
+    "demos": {"teacher": "teacher", "out": "out", "overwrite": "fresh", "preset": None},
+    "ft": {"dataset": None, "out": "out", "preset": "ft_preset"},
+    "eval": {"policy": None, "checkpoint": None, "out": "out", "seeds": "seeds",
+             "num_envs": "num_envs", "training_curve": None, "tables_from": None, "preset": None},
+}
+# Demo settings that do not change the data: left out of the dataset's cache key.
+DEMOS_OPERATIONAL = {"num_workers", "progress", "fsync", "chunk_size", "contact_sheet"}
+TABLE_COLUMNS = ("variant", "demos (episodes, frames, mode)", "final train loss",
+                 "success ± 95% CI", "mean steps")
+
+Overrides = tyro.conf.Suppress[dict[str, Any]]
+
+
+@dataclasses.dataclass
+class FindingsConfig:
+  """One finding: shared teacher -> per variant demos, finetune, eval on the same seeds -> table."""
+  out: str = "runs/findings"  # experiment dir: demos/, per-variant dirs, findings.json, FINDINGS.md
+  teacher: str | None = None  # teacher dir; None: the shipped mjx_octo/pretrained/teacher_sac
+  seeds: str = "0,1,2"  # eval seeds, the same for every variant (identical episodes)
+  num_envs: int = 256  # eval episodes per seed
+  eval_max_steps: int = 200  # eval episode cap
+  model: str = "octo_small"  # train.octo_ft --model
+  ft_preset: str = "ft_default"  # train.octo_ft --preset
+  ft_steps: int = 25_000  # train.octo_ft --num-steps
+  batch_size: int = 16  # train.octo_ft --batch-size
+  seed: int = 0  # train.octo_ft --seed (init, data order, noise)
+  gl_backend: str = "osmesa"  # osmesa (CPU) or egl (GPU hosts): demos and eval rendering
+  num_render_workers: int | None = None  # render processes for demos and eval; None: one per core
+  num_episodes: int = 300  # demo episodes (a variant's demos.num_episodes wins)
+  deterministic_demos: bool = False  # teacher mean actions instead of samples
+  demo_seed: int = 0  # train.collect_demos --seed
+  demo_steps: int | None = None  # demo episode cap; None: the env's MAX_STEPS
+  title: str = ""  # heading of FINDINGS.md
+  expectation: str = ""  # what the seed found; shown next to the table
+  fresh: bool = False  # delete --out first instead of reusing finished stages
+  progress: bool = True  # tqdm bars in demos and eval
+  # Overrides for every variant ({"field": value} of CollectDemosConfig / FinetuneConfig /
+  # EvalConfig), and the variants themselves; set in the preset JSON.
+  demos: Overrides = dataclasses.field(default_factory=dict)
+  ft: Overrides = dataclasses.field(default_factory=dict)
+  eval: Overrides = dataclasses.field(default_factory=dict)
+  variants: tyro.conf.Suppress[tuple[dict[str, Any], ...]] = ()
+  preset: str | None = None  # set by --preset
+
+
+# ------------------------------------------------------------------ overrides -> flags
+
+
+def _stage_config(stage: str) -> type:
+  """The dataclass whose fields a stage's overrides name (imports no JAX)."""
+  if stage == "demos":
+    from train.collect_demos import CollectDemosConfig
+    return CollectDemosConfig
+  if stage == "ft":
+    from mjx_octo.finetune.config import FinetuneConfig
+    return FinetuneConfig
+  if stage == "eval":
+    from train.eval import EvalConfig
+    return EvalConfig
+  raise ConfigError(f"unknown stage {stage!r} (stages: {', '.join(STAGES)})")
+
+
+def _flag(prefix: str, key: str) -> str:
+  return "--" + prefix + key.replace("_", "-")
+
+
+def _is_plain_bool(tp: Any) -> bool:
+  return tp is bool
+
+
+def to_flags(overrides: Mapping[str, Any], cls: type, where: str, prefix: str = "") -> list[str]:
+  """CLI flags for ``cls``'s tyro parser from ``{"field": value}``, checking every key.
+
+  Lists become repeated values (``--cameras primary wrist``), a ``bool`` field becomes
+  ``--flag`` / ``--no-flag``, nested dicts become dotted flags (``--optim.lr 0.0001``), None
+  becomes ``None``. Unknown keys raise ConfigError naming ``where`` and the key.
+  """
+  if not isinstance(overrides, Mapping):
+    raise ConfigError(f"{where}: expected an object of {cls.__name__} fields, got "
+                      f"{type(overrides).__name__}")
+  fields = {f.name: f for f in dataclasses.fields(cls)}
+  hints = typing.get_type_hints(cls)
+  flags: list[str] = []
+  for raw_key, value in overrides.items():
+    if raw_key.startswith("_"):  # comments such as "_doc"
+      continue
+    key = raw_key.replace("-", "_")
+    if key not in fields:
+      raise ConfigError(f"{where}: unknown key {prefix + raw_key!r} for {cls.__name__} "
+                        f"(fields: {', '.join(fields)})")
+    tp = hints[key]
+    if dataclasses.is_dataclass(tp):
+      if not isinstance(value, Mapping):
+        raise ConfigError(f"{where}: {prefix + key!r} is a group of {tp.__name__} fields; give an "
+                          f"object such as {{\"{dataclasses.fields(tp)[0].name}\": ...}}")
+      flags += to_flags(value, tp, where, prefix=f"{prefix}{key}.")
+    elif isinstance(value, Mapping):
+      raise ConfigError(f"{where}: {prefix + key!r} is not a group of fields; got an object")
+    elif isinstance(value, bool) and _is_plain_bool(tp):
+      flags.append(_flag(prefix, key) if value else _flag(prefix, "no_" + key))
+    elif isinstance(value, (list, tuple)):
+      flags += [_flag(prefix, key), *(str(v) for v in value)]
+    else:
+      flags += [_flag(prefix, key), "None" if value is None else str(value)]
+  return flags
+
+
+def check_variants(variants: Sequence[Any], where: str,
+                   common: Mapping[str, Mapping[str, Any]] | None = None) -> list[dict[str, Any]]:
+  """Validate the variants (and the common overrides); returns them with a ``slug`` each.
+
+  Every key is checked against the stage's config, and keys that this tool sets itself
+  (``out``, ``dataset``, ``seeds``...) are refused, naming ``where`` (the preset file).
+  """
+  def stage_overrides(stage: str, value: Any, at: str) -> dict[str, Any]:
+    cls = _stage_config(stage)
+    if not isinstance(value, Mapping):
+      raise ConfigError(f"{at}: expected an object of {cls.__name__} fields, got "
+                        f"{type(value).__name__}")
+    for key in value:
+      norm = key.replace("-", "_")
+      if norm in RESERVED[stage]:
+        top = RESERVED[stage][norm]
+        how = f"set the top-level {top!r} instead" if top else "train.findings sets it"
+        raise ConfigError(f"{at}: key {key!r} cannot be overridden ({how})")
+    to_flags(value, cls, at)  # raises on unknown keys
+    return dict(value)
+
+  for stage, value in (common or {}).items():
+    stage_overrides(stage, value, f"{where}: {stage}")
+  if not variants:
+    raise ConfigError(f"{where}: no variants; a finding needs a list under \"variants\", e.g. "
+                      '[{"name": "overhead only", "ft": {"cameras": ["primary"]}}]')
+  out, slugs = [], {}
+  for i, v in enumerate(variants):
+    at = f"{where}: variants[{i}]"
+    if not isinstance(v, Mapping):
+      raise ConfigError(f"{at}: expected an object with \"name\" and stage overrides, got "
+                        f"{type(v).__name__}")
+    unknown = [k for k in v if k not in VARIANT_KEYS and not k.startswith("_")]
+    if unknown:
+      raise ConfigError(f"{at}: unknown key {unknown[0]!r} (a variant has: "
+                        f"{', '.join(VARIANT_KEYS)})")
+    name = v.get("name")
+    if not isinstance(name, str) or not name.strip():
+      raise ConfigError(f"{at}: needs a non-empty string \"name\"")
+    at = f"{where}: variant {name!r}"
+    slug = slugify(name)
+    if slug in slugs:
+      raise ConfigError(f"{at}: its directory name {slug!r} clashes with variant "
+                        f"{slugs[slug]!r}; rename one")
+    slugs[slug] = name
+    row = {"name": name, "slug": slug, "note": str(v.get("note", ""))}
+    for stage in STAGES:
+      row[stage] = stage_overrides(stage, v.get(stage, {}), f"{at}: {stage}")
+    out.append(row)
+  return out
+
+
+def slugify(name: str) -> str:
+  slug = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+  return slug or "variant"
+
+
+# ------------------------------------------------------------------ the stages' arguments
+
+
+def _where(cfg: FindingsConfig) -> str:
+  if cfg.preset:
+    try:
+      return str(find_preset(cfg.preset))
+    except ConfigError:
+      return f"--preset {cfg.preset}"
+  return "FindingsConfig.variants"
+
+
+def teacher_dir(cfg: FindingsConfig) -> str:
+  return cfg.teacher or str(SHIPPED_TEACHER)
+
+
+def demos_overrides(cfg: FindingsConfig, variant: Mapping[str, Any]) -> dict[str, Any]:
+  """The variant's full demo settings: experiment fields < top-level ``demos`` < variant's."""
+  base: dict[str, Any] = {"num_episodes": cfg.num_episodes,
+                          "deterministic": cfg.deterministic_demos, "seed": cfg.demo_seed,
+                          "gl_backend": cfg.gl_backend}
+  if cfg.demo_steps is not None:
+    base["num_steps"] = cfg.demo_steps
+  if cfg.num_render_workers is not None:
+    base["num_workers"] = cfg.num_render_workers
+  if not cfg.progress:
+    base["progress"] = False
+  return {**base, **cfg.demos, **variant["demos"]}
+
+
+def demos_key(cfg: FindingsConfig, demos: Mapping[str, Any]) -> tuple[str, str]:
+  """(cache key, dir name) of a dataset: variants with equal keys share one dataset."""
+  data = {k: v for k, v in demos.items() if k not in DEMOS_OPERATIONAL}
+  data["teacher"] = str(Path(teacher_dir(cfg)).resolve())
+  key = json.dumps(data, sort_keys=True, default=str)
+  mode = "det" if demos.get("deterministic") else "stoch"
+  name = (f"n{demos.get('num_episodes')}_{mode}_seed{demos.get('seed')}_"
+          f"{hashlib.sha1(key.encode()).hexdigest()[:8]}")
+  return key, name
+
+
+def demos_args(cfg: FindingsConfig, demos: Mapping[str, Any], out: Path) -> list[str]:
+  return ["--teacher", teacher_dir(cfg), "--out", str(out)] + to_flags(
+      demos, _stage_config("demos"), "demos")
+
+
+def ft_args(cfg: FindingsConfig, variant: Mapping[str, Any], dataset: Path, out: Path) -> list[str]:
+  merged = {"model": cfg.model, "num_steps": cfg.ft_steps, "batch_size": cfg.batch_size,
+            "seed": cfg.seed, "num_envs": 0, **cfg.ft, **variant["ft"]}
+  return ["--preset", cfg.ft_preset, "--dataset", str(dataset), "--out", str(out)] + to_flags(
+      merged, _stage_config("ft"), "ft")
+
+
+def eval_args(cfg: FindingsConfig, variant: Mapping[str, Any], export: Path,
+              out: Path) -> list[str]:
+  merged: dict[str, Any] = {"max_steps": cfg.eval_max_steps, "gl_backend": cfg.gl_backend,
+                            "name": variant["name"]}
+  if cfg.num_render_workers is not None:
+    merged["num_render_workers"] = cfg.num_render_workers
+  if not cfg.progress:
+    merged["progress"] = False
+  merged.update({**cfg.eval, **variant["eval"]})
+  return ["--policy", "octo", "--checkpoint", str(export), "--seeds", cfg.seeds,
+          "--num-envs", str(cfg.num_envs), "--out", str(out)] + to_flags(
+      merged, _stage_config("eval"), "eval")
+
+
+def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
+  """Every stage's arguments for every variant, all checked before anything runs."""
+  from train.eval import parse_seeds
+
+  where = _where(cfg)
+  variants = check_variants(cfg.variants, where,
+                            {"demos": cfg.demos, "ft": cfg.ft, "eval": cfg.eval})
+  parse_seeds(cfg.seeds)
+  if cfg.num_envs < 1:
+    raise ConfigError(f"--num-envs must be >= 1 (got {cfg.num_envs})")
+  teacher = Path(teacher_dir(cfg))
+  if not teacher.exists():
+    raise ConfigError(f"--teacher {teacher}: no such directory (train.sac_brax writes one)")
+  out = Path(cfg.out)
+  steps = []
+  for v in variants:
+    demos = demos_overrides(cfg, v)
+    key, name = demos_key(cfg, demos)
+    data_dir = out / "demos" / name
+    vdir = out / v["slug"]
+    step = {"variant": v, "demos_key": key, "demos_dir": data_dir,
+            "demos_args": demos_args(cfg, demos, data_dir), "demos": demos,
+            "ft_dir": vdir / "ft", "ft_args": ft_args(cfg, v, data_dir, vdir / "ft"),
+            "eval_dir": vdir / "eval",
+            "eval_args": eval_args(cfg, v, vdir / "ft" / "export", vdir / "eval")}
+    # a dry parse: bad values fail now, not after hours of an earlier variant
+    for stage in STAGES:
+      _parse(stage, step[f"{stage}_args"], f"{where}: variant {v['name']!r}: {stage}")
+    steps.append(step)
+  return steps
+
+
+def _parse(stage: str, args: Sequence[str], where: str) -> Any:
+  """Parse ``args`` with the stage's own CLI without running it; errors name ``where``."""
+  import contextlib
+  import io
+
+  cls = _stage_config(stage)
+  err = io.StringIO()
+  try:
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+      parsed = cli(cls, list(args))
+  except SystemExit:
+    msg = " ".join(err.getvalue().split())[-600:]
+    raise ConfigError(f"{where}: {shlex.join(args)} does not parse: {msg}") from None
+  if hasattr(parsed, "validate"):
+    parsed.validate()
+  return parsed
+
+
+# ------------------------------------------------------------------ running
+
+
+def _stage_done(path: Path, args: Sequence[str], marker: str) -> bool:
+  """True if ``path`` holds a finished stage run with exactly ``args``; error if other args."""
+  rec = path / STAGE_FILE
+  if not rec.exists():
+    return False
+  saved = json.loads(rec.read_text())
+  if saved.get("args") != list(args):
+    raise ConfigError(f"{path}: made by earlier arguments ({shlex.join(saved.get('args', []))}), "
+                      f"not the current ones ({shlex.join(args)}); pass --fresh to start the "
+                      f"experiment over, or use another --out")
+  return (path / marker).exists()
+
+
+def _mark_done(path: Path, args: Sequence[str]) -> None:
+  write_json(path / STAGE_FILE, {"args": list(args), "date": _now()})
+
+
+def _now() -> str:
+  return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _banner(text: str) -> float:
+  print(f"\n=== [findings] {text} ===", flush=True)
+  return time.perf_counter()
+
+
+def final_loss(run_dir: Path) -> tuple[float | None, int | None]:
+  """The last finite ``loss`` (and its step) logged in ``run_dir/metrics.jsonl``."""
+  p = run_dir / "metrics.jsonl"
+  loss, step = None, None
+  if p.exists():
+    for line in p.read_text().splitlines():
+      try:
+        row = json.loads(line)
+        value = float(row["loss"])
+      except (ValueError, KeyError, TypeError):
+        continue
+      if math.isfinite(value):
+        loss, step = value, int(row.get("step", 0))
+  return loss, step
+
+
+def dataset_facts(path: Path) -> dict[str, Any]:
+  """Episodes, frames and demo mode from a dataset's meta.json."""
+  meta = json.loads((path / "meta.json").read_text())
+  prov = meta.get("provenance", {})
+  rollout = meta.get("collection", {}).get("rollout", {})
+  return {"episodes": int(meta["num_episodes"]), "frames": int(meta["num_frames"]),
+          "mode": "deterministic" if prov.get("deterministic") else "stochastic",
+          "rolled_out": rollout.get("num_episodes"), "teacher_success": rollout.get("success_rate")}
+
+
+def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any]:
+  """Run (or reuse) every stage of every variant; write and print the findings table."""
+  steps = plan(cfg)
+  out = Path(cfg.out)
+  if cfg.fresh and out.exists():
+    shutil.rmtree(out)
+  for st in steps:  # a finished stage made with other arguments: fail before any work
+    _stage_done(st["ft_dir"], st["ft_args"], "export")
+    _stage_done(st["eval_dir"], st["eval_args"], "summary.json")
+  out.mkdir(parents=True, exist_ok=True)
+  write_json(out / "findings_config.json", to_dict(cfg))
+  t_all = time.perf_counter()
+  from train import collect_demos, octo_ft
+  from train import eval as eval_cli
+
+  made: dict[str, str] = {}  # demos key -> the variant that made or first found it
+  rows = []
+  for i, st in enumerate(steps):
+    v = st["variant"]
+    tag = f"{i + 1}/{len(steps)} {v['name']!r}"
+    timings: dict[str, float] = {}
+    data_dir, ft_dir, eval_dir = st["demos_dir"], st["ft_dir"], st["eval_dir"]
+
+    # demos: one dataset per distinct setting, shared by the variants that ask for it
+    reused = st["demos_key"] in made or (data_dir / "meta.json").exists()
+    if reused:
+      src = made.get(st["demos_key"], "an earlier run")
+      print(f"[findings] {tag}: demos reused from {src}: {data_dir}", flush=True)
+    else:
+      t0 = _banner(f"{tag}: demos ({st['demos']['num_episodes']} episodes, "
+                   f"{'deterministic' if st['demos']['deterministic'] else 'stochastic'})")
+      collect_demos.main(st["demos_args"])
+      timings["demos_s"] = time.perf_counter() - t0
+    made.setdefault(st["demos_key"], v["name"])
+    facts = dataset_facts(data_dir)
+
+    # finetune: octo_ft resumes an interrupted run in the same dir by itself
+    if _stage_done(ft_dir, st["ft_args"], "export"):
+      print(f"[findings] {tag}: finetune already done: {ft_dir}", flush=True)
+    else:
+      t0 = _banner(f"{tag}: finetune ({shlex.join(st['ft_args'][6:])})")
+      res = octo_ft.main(st["ft_args"])
+      if res.get("status") != "done":
+        raise SystemExit(f"[findings] {tag}: finetune ended with status {res.get('status')!r} "
+                         f"({res.get('error', 'see its log')}); rerun the same command to resume")
+      _mark_done(ft_dir, st["ft_args"])
+      timings["ft_s"] = time.perf_counter() - t0
+    loss, loss_step = final_loss(ft_dir)
+
+    # closed-loop eval on the shared seeds
+    if _stage_done(eval_dir, st["eval_args"], "summary.json"):
+      print(f"[findings] {tag}: eval already done: {eval_dir}", flush=True)
+    else:
+      t0 = _banner(f"{tag}: eval on seeds {cfg.seeds} x {cfg.num_envs} envs")
+      eval_cli.main(st["eval_args"])
+      _mark_done(eval_dir, st["eval_args"])
+      timings["eval_s"] = time.perf_counter() - t0
+    summary = json.loads((eval_dir / "summary.json").read_text())
+    rows.append({
+        "variant": v["name"], "slug": v["slug"], "note": v["note"], "overrides": {
+            s: v[s] for s in STAGES},
+        "demos": {**facts, "dir": str(data_dir), "reused": reused, "settings": st["demos"]},
+        "ft": {"dir": str(ft_dir), "final_loss": loss, "final_loss_step": loss_step,
+               "args": st["ft_args"]},
+        "eval": {"dir": str(eval_dir), "pooled": summary["pooled"], "per_seed": summary["per_seed"],
+                 "seeds": summary["seeds"], "num_envs": summary["num_envs"],
+                 "args": st["eval_args"]},
+        "timings_s": timings})
+
+  return report(cfg, rows, out, argv, time.perf_counter() - t_all)
+
+
+# ------------------------------------------------------------------ report
+
+
+def fmt_demos(d: Mapping[str, Any]) -> str:
+  return f"{d['episodes']} ep, {d['frames']:,} frames, {d['mode']}"
+
+
+def fmt_row(row: Mapping[str, Any]) -> list[str]:
+  from mjx_octo.evaluation.tables import fmt_success
+  p = row["eval"]["pooled"]
+  loss = row["ft"]["final_loss"]
+  return [row["variant"], fmt_demos(row["demos"]), "—" if loss is None else f"{loss:.4f}",
+          f"{fmt_success(p)} ({p['successes']}/{p['episodes']})",
+          "—" if p.get("mean_steps") is None else f"{p['mean_steps']:.1f}"]
+
+
+def findings_table(rows: Sequence[Mapping[str, Any]]) -> str:
+  from mjx_octo.evaluation.tables import markdown_table
+  return markdown_table(TABLE_COLUMNS, [fmt_row(r) for r in rows])
+
+
+def loss_vs_success_plot(rows: Sequence[Mapping[str, Any]], path: Path, title: str) -> Path | None:
+  """Scatter of final train loss against pooled success (95% CI bars), one point per variant."""
+  import matplotlib
+  matplotlib.use("Agg")
+  from matplotlib.figure import Figure
+
+  pts = [(r["ft"]["final_loss"], r["eval"]["pooled"], r["variant"]) for r in rows
+         if r["ft"]["final_loss"] is not None]
+  if not pts:
+    return None
+  fig = Figure(figsize=(6.0, 4.2), dpi=110, layout="constrained")
+  ax = fig.add_subplot(1, 1, 1)
+  for loss, p, name in pts:
+    y = 100 * p["rate"]
+    err = [[y - 100 * p["ci_low"]], [100 * p["ci_high"] - y]]
+    ax.errorbar([loss], [y], yerr=err, fmt="o", capsize=4, label=name)
+    ax.annotate(name, (loss, y), textcoords="offset points", xytext=(6, 6), fontsize=8)
+  ax.set_xlabel("final train loss (last metrics.jsonl row)")
+  ax.set_ylabel("closed-loop success, % (95% Wilson CI)")
+  ax.set_ylim(-5, 105)
+  ax.margins(x=0.3)  # room for the labels
+  ax.grid(alpha=0.3)
+  ax.set_title(title or "train loss vs success", fontsize=10)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+  fig.savefig(tmp, format="png")
+  tmp.replace(path)
+  return path
+
+
+def loss_note(rows: Sequence[Mapping[str, Any]]) -> str:
+  """One line comparing the lowest-loss variant with the most successful one."""
+  have = [r for r in rows if r["ft"]["final_loss"] is not None]
+  if len(have) < 2:
+    return ""
+  low = min(have, key=lambda r: r["ft"]["final_loss"])
+  top = max(r["eval"]["pooled"]["rate"] for r in have)
+  tied = [r for r in have if r["eval"]["pooled"]["rate"] == top]
+  if len(tied) > 1:
+    return (f"{len(tied)} variants tie on success ({100 * top:.1f}%) while their final train "
+            f"losses differ (lowest: {low['variant']!r}, {low['ft']['final_loss']:.4f}): the loss "
+            "does not tell them apart any better than the eval does.")
+  best = tied[0]
+  if low is best:
+    return (f"Lowest final train loss and highest success: {low['variant']!r} (here the two agree; "
+            "the loss is still no eval metric, read the success column).")
+  return (f"Lowest final train loss: {low['variant']!r} ({low['ft']['final_loss']:.4f}, success "
+          f"{100 * low['eval']['pooled']['rate']:.1f}%); highest success: {best['variant']!r} "
+          f"({100 * best['eval']['pooled']['rate']:.1f}%, loss {best['ft']['final_loss']:.4f}): "
+          "the train loss does not rank the policies.")
+
+
+def _device() -> dict[str, Any]:
+  import jax
+  d = jax.devices()[0]
+  return {"platform": d.platform, "device_kind": getattr(d, "device_kind", ""),
+          "count": jax.device_count(), "jax": jax.__version__}
+
+
+def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
+           argv: Sequence[str] | None, wall_s: float) -> dict[str, Any]:
+  table = findings_table(rows)
+  png = loss_vs_success_plot(rows, out / "loss_vs_success.png", cfg.title)
+  argv = list(argv if argv is not None else sys.argv[1:])
+  command = "python -m train.findings " + shlex.join(argv)
+  note = loss_note(rows)
+  eps = rows[0]["eval"]
+  scale = (f"{len(eps['seeds'])} seed(s) ({', '.join(map(str, eps['seeds']))}) x {eps['num_envs']} "
+           f"episodes per variant, identical episodes for every variant; success pooled over seeds "
+           f"with a 95% Wilson CI; mean steps over successes; final train loss = the last "
+           f"`loss` in the finetune run's metrics.jsonl ({cfg.model}, {cfg.ft_preset}, "
+           f"{cfg.ft_steps} steps, batch {cfg.batch_size}).")
+  device = _device()
+  date = _now()
+  md = [f"# {cfg.title or 'Finding: ' + (cfg.preset or 'variants')}", ""]
+  if cfg.expectation:
+    md += [f"Expected: {cfg.expectation}", ""]
+  md += [table, "", scale, ""]
+  if note:
+    md += [note, ""]
+  if png is not None:
+    md += [f"![final train loss vs success]({png.name})", ""]
+  md += ["```bash", command, "```", "",
+         f"Device: {device['platform']} {device['device_kind']} x{device['count']} "
+         f"(JAX {device['jax']}); date {date}; wall {wall_s / 60:.1f} min.", ""]
+  (out / "FINDINGS.md").write_text("\n".join(md))
+  doc = {"title": cfg.title, "expectation": cfg.expectation, "preset": cfg.preset,
+         "command": command, "table": table, "columns": list(TABLE_COLUMNS), "rows": rows,
+         "loss_note": note, "plot": png.name if png else None, "config": to_dict(cfg),
+         "teacher": teacher_dir(cfg), "device": device, "date": date, "wall_s": wall_s}
+  write_json(out / "findings.json", doc)
+  print(f"\n[findings] wrote {out}/: FINDINGS.md, findings.json"
+        f"{', ' + png.name if png else ''}; per variant: <variant>/ft, <variant>/eval; demos/")
+  print(f"\n{cfg.title or 'Findings'}: {scale}\n")
+  if note:
+    print(note + "\n")
+  print(table, flush=True)
+  return doc
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+  argv = list(sys.argv[1:] if argv is None else argv)
+  try:
+    return run(cli(FindingsConfig, argv, description=__doc__), argv)
+  except ConfigError as e:
+    raise SystemExit(f"train.findings: {e}") from e
+
+
+if __name__ == "__main__":
+  main()
