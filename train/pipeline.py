@@ -87,7 +87,7 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
   timings["demos"] = time.perf_counter() - t0
 
   from train import octo_ft
-  t0 = _stage(f"finetune: tiny Octo from scratch, {cfg.ft_steps} steps at batch {cfg.ft_batch}")
+  t0 = _stage(f"finetune: octo_cpu from scratch (no pretrained weights offline), {cfg.ft_steps} steps at batch {cfg.ft_batch}")
   ft = octo_ft.main(["--preset", cfg.ft_preset, "--dataset", str(out / "demos"),
                      "--out", str(out / "octo_ft"), "--num-steps", str(cfg.ft_steps),
                      "--batch-size", str(cfg.ft_batch), "--num-envs", "0", "--seed", str(cfg.seed)])
@@ -99,7 +99,7 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
             "--max-steps", str(cfg.eval_max_steps), "--gl-backend", cfg.gl_backend,
             "--num-render-workers", str(cfg.num_render_workers), "--video-episodes", "0"]
   evals = [("teacher", ["--policy", "teacher", "--checkpoint", teacher_dir, "--name", "SAC teacher"]),
-           ("octo_ft", ["--policy", "octo", "--checkpoint", octo_ckpt, "--name", "Octo finetuned (tiny, CPU)",
+           ("octo_ft", ["--policy", "octo", "--checkpoint", octo_ckpt, "--name", "Octo finetuned (octo_cpu, from scratch)",
                         "--video-episodes", "2"]),
            ("octo_zero_shot", ["--policy", "octo-zero-shot", "--checkpoint", octo_ckpt,
                                "--name", "Octo zero-shot (untrained head)"]),
@@ -117,7 +117,7 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
              "eval_dirs": dirs, "table": table}
   write_json(out / "pipeline_summary.json", summary)
   (out / "RESULTS.md").write_text(
-      f"# Pipeline results (CPU small scale)\n\nTeacher: {teacher_desc}. Octo: tiny, trained from "
+      f"# Pipeline results (CPU small scale)\n\nTeacher: {teacher_desc}. Octo: octo_cpu, trained from "
       f"scratch for {cfg.ft_steps} steps (no pretrained weights offline).\n\n{table}\n")
   print(f"\n[pipeline] outputs in {out}/ (RESULTS.md, eval/*/episodes.csv, octo_ft/, demos/)")
   print("[pipeline] stage times: " + ", ".join(f"{k} {v:.0f}s" for k, v in timings.items()))
