@@ -308,18 +308,25 @@ def _check_actions(actions: Any, batch: int) -> None:
     raise FloatingPointError(f"sample_actions gave shape {a.shape}, finite={np.isfinite(a).all()}")
 
 
+def _compile_and_warm(model: Any, obs: Any, tasks: Any, keys: list, warmup: int,
+                      batch: int) -> float:
+  """First call (compile) time; then ``warmup`` untimed calls. Uses keys[0 : 1 + warmup]."""
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(model.sample_actions(obs, tasks, rng=keys[0]))
+  first_s = time.perf_counter() - t0
+  _check_actions(out, batch)
+  for k in keys[1:1 + warmup]:
+    jax.block_until_ready(model.sample_actions(obs, tasks, rng=k))
+  return first_s
+
+
 def bench_sample_latency(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -> dict:
   model = ctx.variant_model(v.dtype, v.impl, v.remat)
   inputs = ctx.device_inputs(v.batch)
   obs, tasks = inputs["observation"], inputs["task"]
   n, nh = args.latency_iters, args.host_input_iters
   keys = _keys(args.seed, 1 + args.warmup + n + 1 + nh)
-  t0 = time.perf_counter()
-  out = jax.block_until_ready(model.sample_actions(obs, tasks, rng=keys[0]))
-  first_s = time.perf_counter() - t0
-  _check_actions(out, v.batch)
-  for k in keys[1:1 + args.warmup]:
-    jax.block_until_ready(model.sample_actions(obs, tasks, rng=k))
+  first_s = _compile_and_warm(model, obs, tasks, keys, args.warmup, v.batch)
   times = []
   for k in keys[1 + args.warmup:1 + args.warmup + n]:
     t = time.perf_counter()
@@ -349,12 +356,7 @@ def bench_sample_throughput(ctx: PresetCtx, v: Variant, args: argparse.Namespace
   obs, tasks = inputs["observation"], inputs["task"]
   n = args.throughput_iters
   keys = _keys(args.seed, 1 + args.warmup + n)
-  t0 = time.perf_counter()
-  out = jax.block_until_ready(model.sample_actions(obs, tasks, rng=keys[0]))
-  first_s = time.perf_counter() - t0
-  _check_actions(out, v.batch)
-  for k in keys[1:1 + args.warmup]:
-    jax.block_until_ready(model.sample_actions(obs, tasks, rng=k))
+  first_s = _compile_and_warm(model, obs, tasks, keys, args.warmup, v.batch)
   t0 = time.perf_counter()
   outs = [model.sample_actions(obs, tasks, rng=k) for k in keys[1 + args.warmup:]]
   jax.block_until_ready(outs)

@@ -24,9 +24,11 @@ class _Transformer:
 
 class _Head:
   horizon, dim = 4, 7
+  clip_x0_seen: list = []  # the diffusion update each traced call asked for
 
-  def predict_action(self, out, rng=None, train=False):
+  def predict_action(self, out, rng=None, train=False, clip_x0=None):
     """Chunk entries encode what the model saw: h*100 + frame id (pixel) of window slot h%W."""
+    self.clip_x0_seen.append(clip_x0)
     img = out["obs"]["image_primary"][:, :, 0, 0, 0].astype(jnp.float32)  # (N, W)
     tpm = out["tpm"].astype(jnp.float32)
     w = img.shape[1]
@@ -99,6 +101,17 @@ def test_policy_history_window_chunks_and_units():
   with pytest.raises(ValueError, match="actions_per_chunk"):
     OctoPolicy(FakeModule(), {}, {}, mean, std, window=2, action_horizon=4, action_dim=7,
                image_shapes=shapes, actions_per_chunk=5)
+  # the diffusion update: clip-x0 (the default) clips x0 at the head's max_action; official
+  # passes nothing, so the head runs octo's own update
+  for sampler, want in (("clip-x0", 3.0), ("official", None)):
+    _Head.clip_x0_seen.clear()
+    p = OctoPolicy(FakeModule(), {}, {}, mean, std, window=2, action_horizon=4, action_dim=7,
+                   image_shapes=shapes, sampler=sampler, max_action=3.0)
+    p.act(p.init_carry(2), frames(0), jax.random.PRNGKey(0))
+    assert _Head.clip_x0_seen == [want] and p.info["sampler"] == sampler
+  with pytest.raises(ValueError, match="--sampler 'ddim'"):
+    OctoPolicy(FakeModule(), {}, {}, mean, std, window=2, action_horizon=4, action_dim=7,
+               image_shapes=shapes, sampler="ddim")
 
 
 @pytest.mark.slow

@@ -76,6 +76,20 @@ def test_stop_and_resume_equals_uninterrupted(work, straight):
   assert len(stats["action"]["mean"]) == 7 and len(stats["action"]["std"]) == 7
 
 
+def test_time_limit_ends_training_like_num_steps(work, straight):
+  """--time-limit-s (a lease's length) stops early, then checkpoints and exports as at the end;
+  the state reached is the uninterrupted run's at that step."""
+  from train import octo_ft
+  res = octo_ft.main(args(work, "timed", **{"num-steps": 6, "time-limit-s": 1e-6, "log-every": 2,
+                                            "steps-per-call": 2}))
+  assert res["status"] == "time_limit" and res["steps"] == 2  # the first call always runs
+  assert C.Checkpointer(work / "timed" / "checkpoints").latest_step() == 2
+  assert (work / "timed" / "export" / "config.json").exists()
+  a = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params_at(work / "timed", 2))])
+  b = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params_at(straight, 2))])
+  assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b)  # fused steps: float rounding only
+
+
 def test_host_prefetch_and_fused_steps_match(work, straight):
   """The fallback for datasets that do not fit on the device, with 2 steps per jitted call."""
   from train import octo_ft

@@ -13,17 +13,7 @@ from mjx_octo.octo import OctoModel, OctoModule, load_config, make_example_batch
 from mjx_octo.octo.components import block_transformer as bt
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES
 
-from test_octo_parity import load_tiny, nest
-
-
-@pytest.fixture(scope="module")
-def npz(octo_reference):
-  return np.load(octo_reference / "tiny_reference.npz")
-
-
-@pytest.fixture(scope="module")
-def model(octo_reference):
-  return load_tiny(str(octo_reference / "tiny_ckpt"))
+from octo_ref import model, nest, npz  # noqa: F401 (model, npz: fixtures)
 
 
 def layout_meta(layout: dict) -> tuple[np.ndarray, list[str]]:

@@ -19,7 +19,7 @@ from mjx_octo.octo.head_swap import HeadSwapError
 from mjx_octo.octo.octo_model import make_text_processor
 from mjx_octo.octo.spec import UnknownModuleError
 
-from test_octo_parity import load_tiny, nest
+from octo_ref import model, nest, npz  # noqa: F401 (model, npz: fixtures)
 
 HF_TOKENIZER = {"module": "octo.data.utils.text_processing", "name": "HFTokenizer", "args": [],
                 "kwargs": {"tokenizer_name": "t5-base", "encode_with_model": False,
@@ -34,16 +34,6 @@ def flat(tree) -> dict[str, np.ndarray]:
 def trees_equal(a, b) -> bool:
   fa, fb = flat(a), flat(b)
   return fa.keys() == fb.keys() and all(np.array_equal(fa[k], fb[k]) for k in fa)
-
-
-@pytest.fixture(scope="module")
-def npz(octo_reference):
-  return np.load(octo_reference / "tiny_reference.npz")
-
-
-@pytest.fixture(scope="module")
-def model(octo_reference) -> OctoModel:
-  return load_tiny(str(octo_reference / "tiny_ckpt"))
 
 
 @pytest.fixture(scope="module")

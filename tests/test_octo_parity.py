@@ -8,8 +8,6 @@ denoiser's pred_eps, and the full sampler fed the recorded noise. Tolerances are
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,29 +15,13 @@ import pytest
 
 from mjx_octo.octo import OctoModel
 
+from octo_ref import model, nest, npz  # noqa: F401 (model, npz: fixtures)
+
 ATOL = RTOL = 1e-4
 SAMPLE_TOL = 5e-4
 SCENARIOS = ("lang", "goal")
 GROUPS = ("task_language", "obs_primary", "obs_wrist", "obs_task_language", "readout_action",
           "task", "obs")
-
-
-@functools.lru_cache(maxsize=None)
-def load_tiny(path: str) -> OctoModel:
-  """One loaded tiny model (and so one set of compiled programs) for all octo test files."""
-  return OctoModel.load_pretrained(path)
-
-
-def nest(npz: np.lib.npyio.NpzFile, prefix: str) -> dict:
-  out: dict = {}
-  for key in npz.files:
-    if key.startswith(prefix + "."):
-      parts = key[len(prefix) + 1:].split(".")
-      cur = out
-      for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-      cur[parts[-1]] = npz[key]
-  return out
 
 
 def close(ours, ref, atol=ATOL, rtol=RTOL, what=""):
@@ -61,16 +43,6 @@ def flat_intermediates(tree, prefix=()) -> dict[str, np.ndarray]:
     elif isinstance(v, dict):
       out.update(flat_intermediates(v, prefix + (k,)))
   return out
-
-
-@pytest.fixture(scope="module")
-def npz(octo_reference):
-  return np.load(octo_reference / "tiny_reference.npz")
-
-
-@pytest.fixture(scope="module")
-def model(octo_reference) -> OctoModel:
-  return load_tiny(str(octo_reference / "tiny_ckpt"))
 
 
 @pytest.fixture(scope="module")

@@ -36,6 +36,7 @@ class EvalConfig:
   name: str | None = None  # label in tables and files; default: the policy's own name
   deterministic: bool = True  # teacher: mean action; --stochastic samples
   actions_per_chunk: int = 1  # Octo: actions executed from each predicted chunk
+  sampler: str = "clip-x0"  # Octo diffusion update: clip-x0 (predicted x0 clipped) | official
   video_episodes: int = 4  # episodes in the MP4 (half failures when there are any); 0 = none
   video_fps: int = 20
   gl_backend: str = "osmesa"  # osmesa (CPU) or egl (GPU hosts)
@@ -139,6 +140,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
     ckpts = [{"step": None, "checkpoint": cfg.checkpoint, "loss": None}]
 
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
+                 sampler=cfg.sampler,
                  seed=seeds[0])
   renderer = None
   curve, records, results, policy = [], [], [], None

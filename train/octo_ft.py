@@ -296,6 +296,7 @@ class Evaluator:
     if parallel_size(params) > 1:  # the policy runs on one device
       params = parallel.local_copy(params)
     policy = policy_from_model(self.model, params, actions_per_chunk=cfg.actions_per_chunk,
+                               sampler=cfg.sampler,
                                tasks=self.tasks, stats=(self.mean, self.std), name="octo",
                                info={"training": f"finetuned {step} steps"})
     t0 = time.perf_counter()
@@ -484,7 +485,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                                    meta, start, tb, out, evaluator, is_main)
     result.update(train_info)
     step = int(jax.device_get(state.step))
-    if result["status"] == "done":
+    if result["status"] in ("done", "time_limit"):
       ck.save(step, saveable(state), meta)
       ck.wait()
       full = merge_frozen(state.params, frozen)
@@ -558,6 +559,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
   metrics_f = open(out / "metrics.jsonl", "a") if is_main else None
   t_log, steps_log, paused = time.perf_counter(), 0, 0.0
   train_s, t_train0 = 0.0, time.perf_counter()
+  eval_total = 0.0  # in-training evals do not count against --time-limit-s
   status = "done"
 
   def resolve(keep_last: bool) -> None:
@@ -605,7 +607,9 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
         step = first + n
         bar.update(n)
         steps_log += n
-        stopping = sigs.requested is not None or step >= stop_at
+        out_of_time = bool(cfg.time_limit_s) and \
+            time.perf_counter() - t_train0 - eval_total >= cfg.time_limit_s
+        stopping = sigs.requested is not None or step >= stop_at or out_of_time
         if step % cfg.log_every == 0 or stopping:
           resolve(keep_last=False)
           now = time.perf_counter()
@@ -633,12 +637,17 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
           evaluator(merge_frozen(state.params, frozen), step, final=False)
           dt = time.perf_counter() - t0
           paused += dt
+          eval_total += dt
           train_s -= dt
         if stopping:
           if sigs.requested is not None:
             status = "interrupted"
             log.warning("%s: checkpoint saved at step %d; rerun the same command to resume",
                         sigs.requested, step)
+          elif out_of_time and step < stop_at:
+            status = "time_limit"
+            log.info("--time-limit-s %.0f: training ends at step %d of %d", cfg.time_limit_s,
+                     step, cfg.num_steps)
           elif step < cfg.num_steps:
             status = "stopped"
             log.info("--stop-at-step %d: checkpoint saved; rerun without it to resume", step)
@@ -670,4 +679,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 if __name__ == "__main__":
   res = main()
-  sys.exit(0 if res.get("status") in ("done", "interrupted", "stopped") else 1)
+  sys.exit(0 if res.get("status") in ("done", "interrupted", "stopped", "time_limit") else 1)

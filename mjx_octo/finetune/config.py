@@ -89,12 +89,15 @@ class FinetuneConfig:
   num_envs: int = 16  # 0 = no closed-loop eval
   eval_seed: int = 1000  # targets/start states of the closed-loop episodes
   actions_per_chunk: int = 1  # actions executed from each sampled chunk before replanning
+  sampler: str = "clip-x0"  # eval diffusion update: clip-x0 (predicted x0 clipped) | official
   video_episodes: int = 4  # episodes in the MP4 (0 = none)
   render_workers: int | None = None  # None = automatic
   gl_backend: str | None = None  # osmesa | egl; None = $MUJOCO_GL, else egl on GPU, osmesa on CPU
   eval_max_steps: int | None = None  # episode cap; None = the env's MAX_STEPS (200)
   # --- drills
   stop_at_step: int = 0  # >0: checkpoint and exit cleanly at this step, as on SIGTERM
+  time_limit_s: float = 0.0  # >0: end training after this many seconds of it (a lease's length):
+  #   checkpoint, export and final eval as at --num-steps; the steps reached are recorded
 
   def validate(self) -> None:
     """Reject impossible settings early, naming the flag."""
@@ -110,9 +113,12 @@ class FinetuneConfig:
         (self.log_every >= 1, f"--log-every must be >= 1 (got {self.log_every})"),
         (self.eval_every >= 0, f"--eval-every must be >= 0 (got {self.eval_every})"),
         (self.num_envs >= 0, f"--num-envs must be >= 0 (got {self.num_envs})"),
+        (self.time_limit_s >= 0, f"--time-limit-s must be >= 0 (got {self.time_limit_s})"),
         (1 <= self.actions_per_chunk <= self.action_horizon,
          f"--actions-per-chunk must be in [1, --action-horizon={self.action_horizon}] "
          f"(got {self.actions_per_chunk})"),
+        (self.sampler in ("clip-x0", "official"),
+         f"--sampler must be clip-x0 or official (got {self.sampler!r})"),
         (len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
          f"--cameras must name distinct cameras (got {self.cameras})"),
         (0.0 < self.device_memory_fraction <= 1.0,

@@ -4,7 +4,7 @@ Per control step, for all N envs at once, one jitted call: resize the rendered f
 to the model's input sizes with the train step's function (``mjx_octo.finetune.resize``;
 no op when they already match), push them into each env's history window (the first
 frame of an episode fills the window, the padded slots masked by ``timestep_pad_mask``,
-exactly as in training), run the transformer and the diffusion sampler (a ``lax.scan``),
+exactly as in training), run the transformer and the diffusion sampler (a ``lax.scan``; ``sampler``, below),
 denormalise with the dataset's mean/std, and convert radians to env units
 (/ ACTION_SCALE, clipped to [-1, 1]). With ``actions_per_chunk = k`` a chunk is sampled
 every k steps and its actions are executed in turn. The program takes the params as an
@@ -32,6 +32,10 @@ log = logging.getLogger(__name__)
 
 ACTION_SCALE = 0.1  # rad per env action unit (mjx_octo.envs.ACTION_SCALE)
 DEFAULT_INSTRUCTION = "reach the green target"
+# Diffusion update at eval: "clip-x0" clips the predicted clean chunk to the head's max_action
+# (the range training clips actions to) before each step; "official" is octo's update, which
+# turns a fresh head's small eps errors at the first, pure-noise step into +-max_action garbage.
+SAMPLERS = ("clip-x0", "official")
 _PROGRAMS: dict[tuple, Any] = {}
 
 
@@ -43,16 +47,24 @@ def action_scale() -> float:
     return ACTION_SCALE
 
 
-def _sample_chunk(module, params, obs, tasks, key):
+def check_sampler(sampler: str, where: str = "--sampler") -> str:
+  if sampler not in SAMPLERS:
+    raise ValueError(f"{where} {sampler!r}: expected one of {', '.join(SAMPLERS)}")
+  return sampler
+
+
+def _sample_chunk(module, params, obs, tasks, key, clip_x0):
   """(N, horizon, action_dim) normalised actions for the last window step."""
   def body(mdl):
     out = mdl.octo_transformer(obs, tasks, obs["timestep_pad_mask"], train=False)
-    return mdl.heads["action"].predict_action(out, rng=key, train=False)
+    kwargs = {} if clip_x0 is None else {"clip_x0": clip_x0}
+    return mdl.heads["action"].predict_action(out, rng=key, train=False, **kwargs)
   return module.apply({"params": params}, method=body)
 
 
-def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...]):
-  cache_key = (id(module), window, k, cams)
+def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
+                 clip_x0: float | None):
+  cache_key = (id(module), window, k, cams, clip_x0)
   hit = _PROGRAMS.get(cache_key)
   if hit is not None and hit[0] is module:
     return hit[1]
@@ -74,7 +86,7 @@ def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...]):
     tasks_n = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape[1:]), tasks)
 
     def plan(_):
-      return _sample_chunk(module, params, obs, tasks_n, key)
+      return _sample_chunk(module, params, obs, tasks_n, key, clip_x0)
 
     if k == 1:
       chunk = plan(None)
@@ -105,6 +117,7 @@ class OctoPolicy:
   def __init__(self, module: Any, params: Any, tasks: Mapping[str, Any], action_mean: Any,
                action_std: Any, *, window: int, action_horizon: int, action_dim: int,
                image_shapes: Mapping[str, Sequence[int]], actions_per_chunk: int = 1,
+               sampler: str = "clip-x0", max_action: float = 5.0,
                name: str = "octo", info: Mapping[str, Any] | None = None):
     if not 1 <= actions_per_chunk <= action_horizon:
       raise ValueError(f"OctoPolicy: actions_per_chunk must be in [1, {action_horizon}], got "
@@ -114,6 +127,8 @@ class OctoPolicy:
     self.tasks = jax.tree.map(jnp.asarray, dict(tasks))
     self.window, self.horizon, self.action_dim = int(window), int(action_horizon), int(action_dim)
     self.k = int(actions_per_chunk)
+    self.sampler = check_sampler(sampler)
+    clip_x0 = float(max_action) if sampler == "clip-x0" else None
     self.image_shapes = {k: tuple(v) for k, v in image_shapes.items()}  # "image_primary" -> (H,W,3)
     mean, std = (np.asarray(x, np.float32).reshape(-1) for x in (action_mean, action_std))
     if mean.shape != (self.action_dim,) or std.shape != (self.action_dim,):
@@ -124,8 +139,9 @@ class OctoPolicy:
     cams = ["overhead" if c == "image_primary" else c.removeprefix("image_")
             for c in self.image_shapes]
     self.info = {"params": _param_count(params), "input": "+".join(cams), "training": "",
-                 **dict(info or {})}
-    self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)))
+                 "sampler": sampler, **dict(info or {})}
+    self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)),
+                             clip_x0)
     self._resize_logged: set[str] = set()
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
@@ -211,6 +227,7 @@ def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.nda
 
 
 def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int = 1,
+                      sampler: str = "clip-x0",
                       tasks: Mapping[str, Any] | None = None, stats: Any = None,
                       name: str = "octo", info: Mapping[str, Any] | None = None) -> OctoPolicy:
   """An OctoPolicy for ``model`` (an ``OctoModel``), optionally with other ``params``."""
@@ -224,6 +241,7 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
                     mean, std, window=window, action_horizon=int(head.get("action_horizon", 1)),
                     action_dim=int(head.get("action_dim", 7)),
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
+                    sampler=sampler, max_action=float(head.get("max_action", 5.0)),
                     name=name, info=info)
 
 
@@ -282,7 +300,8 @@ def load_model_and_params(path: str | Path) -> tuple[Any, Any, int | None]:
   return model, params, step
 
 
-def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, **_: Any) -> OctoPolicy:
+def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, sampler: str = "clip-x0",
+                     **_: Any) -> OctoPolicy:
   """``--policy octo --checkpoint DIR``: a finetuned model of ours."""
   if checkpoint is None:
     raise ValueError("--policy octo needs --checkpoint DIR (a train.octo_ft run dir, one of its "
@@ -291,12 +310,13 @@ def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, **_: An
   ft = dict(model.config.get("finetune", {}))
   info = {"training": f"finetuned {step} steps" if step else "finetuned",
           "checkpoint": str(checkpoint), **{k: ft[k] for k in ("model", "pretrained") if k in ft}}
-  return policy_from_model(model, params, actions_per_chunk=actions_per_chunk, name="octo",
-                           info=info)
+  return policy_from_model(model, params, actions_per_chunk=actions_per_chunk, sampler=sampler,
+                           name="octo", info=info)
 
 
 def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 1,
-                               model: str = "octo_small", **_: Any) -> OctoPolicy:
+                               model: str = "octo_small", sampler: str = "clip-x0",
+                               **_: Any) -> OctoPolicy:
   """``--policy octo-zero-shot``: pretrained backbone (or a fresh preset), untrained 7-dim head.
 
   Actions are denormalised with the checkpoint's statistics when it has 7-dim ones, else
@@ -321,7 +341,7 @@ def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 
   except (ValueError, KeyError, TypeError):
     mean, std = np.zeros(7, np.float32), np.ones(7, np.float32)
   return policy_from_model(m, actions_per_chunk=actions_per_chunk, stats=(mean, std),
-                           name="octo-zero-shot",
+                           sampler=sampler, name="octo-zero-shot",
                            info={"training": "0 (pretrained)" if checkpoint else "0 (random init)"})
 
 

@@ -376,11 +376,13 @@ class OctoModel:
                      timestep_pad_mask: Optional[jax.Array] = None, train: bool = False,
                      argmax: bool = False, sample_shape: Sequence[int] = (),
                      rng: Optional[jax.Array] = None, temperature: float = 1.0,
-                     noise: Optional[tuple] = None, head: str = "action") -> jax.Array:
+                     noise: Optional[tuple] = None, head: str = "action",
+                     clip_x0: Optional[float] = None) -> jax.Array:
     """Actions (*sample_shape, B, action_horizon, action_dim) for the window's last step.
 
     One jitted call: a transformer pass, then the head's sampler (a ``lax.scan`` for diffusion).
-    ``noise=(x_init, z)`` replaces the diffusion draws (see DiffusionActionHead.predict_action).
+    ``noise=(x_init, z)`` replaces the diffusion draws and ``clip_x0`` picks the diffusion update
+    (None: the official one; see DiffusionActionHead.predict_action).
     With ``unnormalization_statistics`` (e.g. ``dataset_statistics[name]["action"]``) actions are
     mapped back to dataset units where ``mask`` is True.
     """
@@ -394,13 +396,15 @@ class OctoModel:
     module = self.module
 
     def sample(params, obs, tsk, tpm, rng, noise, stats, *, train, argmax, sample_shape,
-               temperature, head, kind):
+               temperature, head, kind, clip_x0):
       def body(mdl):
         outputs = mdl.octo_transformer(obs, tsk, tpm, train=train)
         kwargs = dict(train=train, sample_shape=sample_shape,
                       embodiment_action_dim=None if stats is None else stats["mean"].shape[-1])
         if noise is not None:
           kwargs["noise"] = noise
+        if clip_x0 is not None:
+          kwargs["clip_x0"] = clip_x0
         if argmax:
           kwargs.update(argmax=True, temperature=temperature)
         return mdl.heads[head].predict_action(outputs, rng=rng, **kwargs)
@@ -410,10 +414,10 @@ class OctoModel:
       return actions
 
     fn = self._jit("sample_actions", sample,
-                   ("train", "argmax", "sample_shape", "temperature", "head", "kind"))
+                   ("train", "argmax", "sample_shape", "temperature", "head", "kind", "clip_x0"))
     return fn(self.params, observations, tasks, timestep_pad_mask, rng, noise, stats, train=train,
               argmax=argmax, sample_shape=tuple(sample_shape), temperature=temperature,
-              head=head, kind=kind)
+              head=head, kind=kind, clip_x0=None if clip_x0 is None else float(clip_x0))
 
   def loss_fn(self, params: Data, batch: Data, rng: jax.Array, train: bool = True,
               head: str = "action") -> tuple[jax.Array, dict[str, jax.Array]]:

@@ -130,12 +130,19 @@ class DiffusionActionHead(nn.Module):
                      rng: Optional[jax.Array] = None, train: bool = False,
                      embodiment_action_dim: Optional[int] = None, *args: Any,
                      sample_shape: Sequence[int] = (), noise: Optional[tuple] = None,
-                     return_trace: bool = False, **kwargs: Any) -> Any:
+                     return_trace: bool = False, clip_x0: Optional[float] = None,
+                     **kwargs: Any) -> Any:
     """Sample actions for the last window step: (*sample_shape, B, horizon, action_dim).
 
     ``noise=(x_init, z)`` replaces the random draws: ``x_init`` (*S, B, [W,] H*A) and ``z``
     (steps, *S, B, [W,] H*A); with W present the last step is used. ``return_trace`` also returns
     x before each step and the final x (steps+1, ...) and each step's eps (steps, ...).
+
+    ``clip_x0=None`` is the official update, ``x <- (x - (1-a)/sqrt(1-a_hat) eps) / sqrt(a)``.
+    At the first step (beta 0.999) that multiplies any eps error by ~32, so a head that has not
+    yet learnt eps = x at pure noise samples garbage at the +-max_action clip. ``clip_x0=c``
+    takes the same step in its posterior form with the predicted x0 clipped to [-c, c] (DDPM's
+    ``clip_denoised``, Ho et al. 2020): identical while x0 stays inside, bounded when not.
     """
     sample_shape = tuple(sample_shape)
     emb = self.embed(transformer_outputs, train=train)
@@ -168,9 +175,16 @@ class DiffusionActionHead(nn.Module):
       t, z = inputs
       time = jnp.broadcast_to(t, (*x.shape[:-1], 1))
       eps = module.apply(variables, emb_last, x, time, train=train, method="denoise")
-      alpha_1 = 1 / jnp.sqrt(alphas[t])
-      alpha_2 = (1 - alphas[t]) / jnp.sqrt(1 - alpha_hats[t])
-      x_new = alpha_1 * (x - alpha_2 * eps)
+      if clip_x0 is None:
+        alpha_1 = 1 / jnp.sqrt(alphas[t])
+        alpha_2 = (1 - alphas[t]) / jnp.sqrt(1 - alpha_hats[t])
+        x_new = alpha_1 * (x - alpha_2 * eps)
+      else:
+        ah_t = alpha_hats[t]
+        ah_prev = jnp.where(t > 0, alpha_hats[jnp.maximum(t - 1, 0)], 1.0)
+        x0_hat = jnp.clip((x - jnp.sqrt(1 - ah_t) * eps) / jnp.sqrt(ah_t), -clip_x0, clip_x0)
+        x_new = (jnp.sqrt(ah_prev) * betas[t] / (1 - ah_t) * x0_hat
+                 + jnp.sqrt(alphas[t]) * (1 - ah_prev) / (1 - ah_t) * x)
       if z is None:
         key, zkey = jax.random.split(key)
         z = jax.random.normal(zkey, full)[..., -1, :]

@@ -1,0 +1,21 @@
+# Stage runner shared by the one-call device scripts (bench/gpu_all.sh, bench/gpu_ft.sh).
+# Each stage runs under its own time limit, cut to what is left of DEADLINE (seconds since
+# T0), so a failure or overrun in one stage still leaves the others' numbers. After every
+# stage the run dir R is tarred (without datasets or checkpoints) into $OUT/<name>.tgz.
+T0=$(date +%s)
+mkdir -p "$R/logs"
+left() { echo $(( ${DEADLINE:-570} - ($(date +%s) - T0) )); }
+pack() {
+  tar czf "$OUT/${PACK:-all}.tgz" -C "$R" --exclude=demos --exclude='*.npy' \
+    --exclude=checkpoints --exclude=export --exclude=model . 2>/dev/null
+}
+stage() {  # stage NAME SECONDS CMD...
+  local name=$1 secs=$2; shift 2
+  local l; l=$(left); (( secs > l )) && secs=$l
+  if (( secs < 25 )); then echo "$name skipped (time)" | tee -a "$R/stages.txt"; return; fi
+  echo "[gpu] === $name (limit ${secs}s) ==="
+  local s; s=$(date +%s)
+  timeout "$secs" "$@" > "$R/logs/$name.log" 2>&1; local rc=$?
+  echo "$name rc=$rc limit=${secs}s took=$(( $(date +%s) - s ))s" | tee -a "$R/stages.txt"
+  tail -n 8 "$R/logs/$name.log" | cut -c1-240; pack
+}
