@@ -342,7 +342,8 @@ def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 
     mean, std = np.zeros(7, np.float32), np.ones(7, np.float32)
   return policy_from_model(m, actions_per_chunk=actions_per_chunk, stats=(mean, std),
                            sampler=sampler, name="octo-zero-shot",
-                           info={"training": "0 (pretrained)" if checkpoint else "0 (random init)"})
+                           info={"training": "0 (backbone loaded, head untrained)" if checkpoint
+                                 else "0 (random init)"})
 
 
 def list_run_checkpoints(run_dir: str) -> list[dict[str, Any]]:
