@@ -7,22 +7,25 @@ set -u
 R=/tmp/ft PACK=ft
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
-SEEDS=${SEEDS:-0,1,2}
+SEEDS=${SEEDS:-0,1,2}  # the teacher; Octo runs seed 0, then MORE_SEEDS
 stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
 stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --out $R/demos --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
 stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-240} --steps-per-call 50 \
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft
-stage eval_octo 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds $SEEDS \
+stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
+stage eval_octo_more 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2} \
+  --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_octo_more \
+  --name "Octo finetuned"
 stage eval_official 60 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
   --out $R/eval_octo_official --name "Octo finetuned (official sampler)"
 stage octo 100 python3 bench/bench_octo.py --presets octo_base --time-budget-s 70 --out $R/bench_octo.json
-python3 -m train.eval --tables-from $R/eval_teacher $R/eval_octo $R/eval_octo_official \
+python3 -m train.eval --tables-from $R/eval_teacher $R/eval_octo $R/eval_octo_more $R/eval_octo_official \
   > $R/table.md 2>&1
 pack
 echo; echo "[gpu] stages:"; cat $R/stages.txt
