@@ -1,6 +1,7 @@
 # One device call for the headline (issues 5/6): from-scratch Octo on the default 300 stochastic
 # demos, then closed-loop success over 3 seeds x 256 episodes beside the teacher; also the env
 # throughput and the demo dataset's end-to-end time (issues 2/3). bench/gpu_all.sh has the rest.
+# Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
 # Usage on the device:  source bench/device_env.sh && FT_SECS=240 bash bench/gpu_ft.sh
 # FT_MODEL (octo_small) and FT_SECS (training seconds, --time-limit-s) scale it to the lease.
 set -u
@@ -8,7 +9,6 @@ R=/tmp/ft PACK=ft
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 SEEDS=${SEEDS:-0,1,2}  # the teacher; Octo runs seed 0, then MORE_SEEDS
-stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
 stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --out $R/demos --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
 stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
@@ -16,6 +16,7 @@ stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_defaul
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft
 stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
+stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
 stage eval_octo_more 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2} \
