@@ -558,8 +558,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
   last = {"loss": None, "lr": None, "grad_norm": None}
   metrics_f = open(out / "metrics.jsonl", "a") if is_main else None
   t_log, steps_log, paused = time.perf_counter(), 0, 0.0
-  train_s, t_train0 = 0.0, time.perf_counter()
-  eval_total = 0.0  # in-training evals do not count against --time-limit-s
+  train_s, t_train0 = 0.0, time.perf_counter()  # train_s: minus the evals' time, until the end
   status = "done"
 
   def resolve(keep_last: bool) -> None:
@@ -608,7 +607,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
         bar.update(n)
         steps_log += n
         out_of_time = bool(cfg.time_limit_s) and \
-            time.perf_counter() - t_train0 - eval_total >= cfg.time_limit_s
+            time.perf_counter() - t_train0 + train_s >= cfg.time_limit_s  # evals do not count
         stopping = sigs.requested is not None or step >= stop_at or out_of_time
         if step % cfg.log_every == 0 or stopping:
           resolve(keep_last=False)
@@ -637,7 +636,6 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
           evaluator(merge_frozen(state.params, frozen), step, final=False)
           dt = time.perf_counter() - t0
           paused += dt
-          eval_total += dt
           train_s -= dt
         if stopping:
           if sigs.requested is not None:

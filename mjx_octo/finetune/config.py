@@ -34,6 +34,10 @@ class OptimConfig:
   frozen_keys: tuple[str, ...] = ("*hf_model*",)
 
 
+# Diffusion updates the eval policy can sample with (mjx_octo.finetune.policy; docs/FINETUNE.md).
+SAMPLERS = ("clip-x0", "official")
+
+
 @dataclasses.dataclass(frozen=True)
 class AugmentConfig:
   """Image augmentation inside the train step (octo's finetuning defaults)."""
@@ -117,8 +121,8 @@ class FinetuneConfig:
         (1 <= self.actions_per_chunk <= self.action_horizon,
          f"--actions-per-chunk must be in [1, --action-horizon={self.action_horizon}] "
          f"(got {self.actions_per_chunk})"),
-        (self.sampler in ("clip-x0", "official"),
-         f"--sampler must be clip-x0 or official (got {self.sampler!r})"),
+        (self.sampler in SAMPLERS,
+         f"--sampler must be one of {', '.join(SAMPLERS)} (got {self.sampler!r})"),
         (len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
          f"--cameras must name distinct cameras (got {self.cameras})"),
         (0.0 < self.device_memory_fraction <= 1.0,

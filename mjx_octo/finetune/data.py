@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_octo.finetune.parallel import put_replicated
+
 NORM_EPS = 1e-8  # octo's: (a - mean) / (std + eps)
 
 
@@ -190,11 +192,6 @@ def images_fit_on_device(nbytes: int, fraction: float) -> tuple[bool, str]:
   ok = nbytes <= fraction * free
   return ok, (f"images {nbytes / 2**30:.2f} GiB {'fit' if ok else 'do not fit'} in "
               f"{fraction:.0%} of free {where} ({free / 2**30:.2f} GiB)")
-
-
-def put_replicated(x: np.ndarray, sharding: jax.sharding.Sharding) -> jax.Array:
-  """Device array from a (possibly memmapped) host array, read in place, multi-host safe."""
-  return jax.make_array_from_callback(x.shape, sharding, lambda idx: np.asarray(x[idx]))
 
 
 def place_data(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray,

@@ -85,14 +85,15 @@ def constrain_batch(tree: Any, mesh: Mesh) -> Any:
       lambda x: jax.lax.with_sharding_constraint(x, batch_sharding(mesh)), tree)
 
 
+def put_replicated(x: np.ndarray, sharding: jax.sharding.Sharding) -> jax.Array:
+  """Device array from a (possibly memmapped) host array, read in place, multi-host safe."""
+  return jax.make_array_from_callback(x.shape, sharding, lambda idx: np.asarray(x[idx]))
+
+
 def replicate(tree: Any, mesh: Mesh) -> Any:
   """Host or device arrays -> copies on every device of the mesh (multi-host safe)."""
   sharding = replicated(mesh)
-
-  def put(x):
-    x = np.asarray(jax.device_get(x))
-    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-  return jax.tree.map(put, tree)
+  return jax.tree.map(lambda x: put_replicated(np.asarray(jax.device_get(x)), sharding), tree)
 
 
 def local_copy(tree: Any) -> Any:

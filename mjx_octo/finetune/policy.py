@@ -4,7 +4,8 @@ Per control step, for all N envs at once, one jitted call: resize the rendered f
 to the model's input sizes with the train step's function (``mjx_octo.finetune.resize``;
 no op when they already match), push them into each env's history window (the first
 frame of an episode fills the window, the padded slots masked by ``timestep_pad_mask``,
-exactly as in training), run the transformer and the diffusion sampler (a ``lax.scan``; ``sampler``, below),
+exactly as in training), run the transformer and the diffusion sampler (a ``lax.scan``;
+the update is ``SAMPLERS``, below),
 denormalise with the dataset's mean/std, and convert radians to env units
 (/ ACTION_SCALE, clipped to [-1, 1]). With ``actions_per_chunk = k`` a chunk is sampled
 every k steps and its actions are executed in turn. The program takes the params as an
@@ -26,16 +27,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_octo.finetune.config import SAMPLERS
 from mjx_octo.finetune.resize import check_resizable, describe, image_sizes_of, resize_cameras
 
 log = logging.getLogger(__name__)
 
 ACTION_SCALE = 0.1  # rad per env action unit (mjx_octo.envs.ACTION_SCALE)
 DEFAULT_INSTRUCTION = "reach the green target"
-# Diffusion update at eval: "clip-x0" clips the predicted clean chunk to the head's max_action
-# (the range training clips actions to) before each step; "official" is octo's update, which
-# turns a fresh head's small eps errors at the first, pure-noise step into +-max_action garbage.
-SAMPLERS = ("clip-x0", "official")
+# SAMPLERS, the diffusion update at eval: "clip-x0" clips the predicted clean chunk to the
+# head's max_action (the range training clips actions to) before each step; "official" is
+# octo's update, which turns a fresh head's small eps errors at the first, pure-noise step
+# into +-max_action garbage.
 _PROGRAMS: dict[tuple, Any] = {}
 
 
@@ -47,9 +49,9 @@ def action_scale() -> float:
     return ACTION_SCALE
 
 
-def check_sampler(sampler: str, where: str = "--sampler") -> str:
+def check_sampler(sampler: str) -> str:
   if sampler not in SAMPLERS:
-    raise ValueError(f"{where} {sampler!r}: expected one of {', '.join(SAMPLERS)}")
+    raise ValueError(f"--sampler {sampler!r}: expected one of {', '.join(SAMPLERS)}")
   return sampler
 
 
@@ -57,8 +59,7 @@ def _sample_chunk(module, params, obs, tasks, key, clip_x0):
   """(N, horizon, action_dim) normalised actions for the last window step."""
   def body(mdl):
     out = mdl.octo_transformer(obs, tasks, obs["timestep_pad_mask"], train=False)
-    kwargs = {} if clip_x0 is None else {"clip_x0": clip_x0}
-    return mdl.heads["action"].predict_action(out, rng=key, train=False, **kwargs)
+    return mdl.heads["action"].predict_action(out, rng=key, train=False, clip_x0=clip_x0)
   return module.apply({"params": params}, method=body)
 
 

@@ -399,12 +399,10 @@ class OctoModel:
                temperature, head, kind, clip_x0):
       def body(mdl):
         outputs = mdl.octo_transformer(obs, tsk, tpm, train=train)
-        kwargs = dict(train=train, sample_shape=sample_shape,
+        kwargs = dict(train=train, sample_shape=sample_shape, clip_x0=clip_x0,
                       embodiment_action_dim=None if stats is None else stats["mean"].shape[-1])
         if noise is not None:
           kwargs["noise"] = noise
-        if clip_x0 is not None:
-          kwargs["clip_x0"] = clip_x0
         if argmax:
           kwargs.update(argmax=True, temperature=temperature)
         return mdl.heads[head].predict_action(outputs, rng=rng, **kwargs)
