@@ -219,6 +219,9 @@ def test_collect_demos_end_to_end(tmp_path):
   assert ds.num_episodes == 3 and ds.num_frames == summary["num_frames"] == 15
   assert ds.images("overhead").shape == (15, 256, 256, 3) and ds.images("wrist").shape == (15, 128, 128, 3)
   assert ds.meta["provenance"]["seed"] == 1 and ds.meta["provenance"]["deterministic"] is False
+  # the look an eval must reproduce; a dataset without the record means the defaults
+  from mjx_octo.dataset.format import render_settings
+  assert render_settings(ds.meta) == render_settings({}) == {"shadows": False, "offsamples": None}
   assert png.exists()
   for e in range(3):
     ep = ds.episode(e)

@@ -126,7 +126,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   teacher = random_teacher(tmp_path / "teacher")
   collect_demos(["--teacher", str(teacher), "--num-episodes", "2", "--num-steps", "4",
                  "--out", str(tmp_path / "data"), "--keep-failures", "--num-workers", "1",
-                 "--seed", "0", "--no-progress", "--no-fsync"])
+                 "--seed", "0", "--no-progress", "--no-fsync", "--offsamples", "0"])
   micro_model_preset(tmp_path / "micro.json")
   res = octo_ft.main(micro_run_args(tmp_path, **{
       "num-steps": 2, "batch-size": 2, "checkpoint-every": 2, "num-envs": 2, "eval-max-steps": 3,
@@ -141,6 +141,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   ep = doc["episodes"][0]
   assert set(ep) >= {"start_distance", "result", "steps", "final_distance"}
   assert ep["result"] in ("SUCCESS", "TIMEOUT") and 1 <= ep["steps"] <= 3
+  # the eval renders frames as the dataset's were (here MSAA off), not the renderer defaults
+  assert doc["render"] == {"shadows": False, "offsamples": 0}
   video = Path(res["video"])
   assert video.exists() and video.stat().st_size > 0 and video.suffix in (".mp4", ".gif")
   assert json.loads((run / "results.json").read_text())["status"] == "done"
@@ -153,6 +155,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   from mjx_octo.octo import OctoModel
   assert [c["step"] for c in list_checkpoints("octo", str(run))] == [2]
   pol = build_policy("octo", str(run / "checkpoints" / "2"))
+  assert pol.render == {"shadows": False, "offsamples": 0}
+  assert build_policy("octo", str(run / "export")).render == pol.render
   exported = OctoModel.load_pretrained(run / "export")
   assert exported.dataset_statistics["action"]["mean"].shape == (7,)
   flat = lambda t: {jax.tree_util.keystr(p): np.asarray(x) for p, x in

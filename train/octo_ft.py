@@ -284,8 +284,9 @@ class Evaluator:
           "egl" if jax.default_backend() == "gpu" else "osmesa")
       p = self.image_shapes.get("image_primary", (256,))[0]
       w = self.image_shapes.get("image_wrist", (128,))[0]
+      look = dict(self.model.config.get("finetune", {}).get("render") or {})
       self._renderer = BatchRenderer(num_workers=self.cfg.render_workers, backend=backend,
-                                     overhead_size=int(p), wrist_size=int(w))
+                                     overhead_size=int(p), wrist_size=int(w), **look)
     return self._renderer
 
   def __call__(self, params: Any, step: int, final: bool) -> dict[str, Any]:
@@ -308,7 +309,9 @@ class Evaluator:
                  "result": "SUCCESS" if r.success else "TIMEOUT", "steps": r.steps,
                  "final_distance": r.final_distance, "min_distance": r.min_distance}
                 for r in res.records()]
+    r = self.renderer()
     doc = {"step": step, "final": final, "summary": summary, "episodes": episodes,
+           "render": {"shadows": r.shadows, "offsamples": r.offsamples},
            "wall_s": time.perf_counter() - t0}
     if jax.process_index() == 0:
       write_json(self.out / "eval" / f"step_{step:07d}.json", doc)
@@ -366,6 +369,7 @@ def enable_compile_cache(path: str) -> None:
 
 def run(cfg: FinetuneConfig) -> dict[str, Any]:
   """Train (or resume), checkpoint, evaluate, export; returns what results.json holds."""
+  from mjx_octo.dataset import format as fmt
   from mjx_octo.dataset import load_dataset
 
   _setup_logging()
@@ -404,6 +408,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   dtype = compute_dtype(cfg.bf16)
   model, how = build_model(cfg, arrays, dtype, stats)
   log.info("%s", how)
+  model.config["finetune"]["render"] = fmt.render_settings(ds.meta)  # eval renders alike
   model = choose_attention(cfg, model, dtype, per_device)
   frozen_keys = tuple(cfg.optim.frozen_keys)
   counts = count_params(model.params, frozen_keys)

@@ -68,6 +68,17 @@ CAMERAS: dict[str, tuple[str, int]] = {"overhead": ("image_overhead", 256),
                                        "wrist": ("image_wrist", 128)}
 
 
+def render_settings(meta: dict) -> dict:
+  """The look (shadows, MSAA) a dataset's frames were rendered with, as BatchRenderer kwargs.
+
+  A policy trained on these frames should be evaluated on frames rendered the same way;
+  datasets without the record are taken to use the defaults (no shadows, the model's MSAA).
+  """
+  r = dict(meta.get("provenance", {}).get("renderer") or {})
+  off = r.get("offsamples")
+  return {"shadows": bool(r.get("shadows", False)), "offsamples": None if off is None else int(off)}
+
+
 def camera_spec(camera: str, size: int) -> ArraySpec:
   array, _ = CAMERAS[camera]
   return ArraySpec(array, "uint8", (size, size, 3), f"{camera} camera RGB, {size}x{size}")

@@ -119,11 +119,13 @@ class OctoPolicy:
                action_std: Any, *, window: int, action_horizon: int, action_dim: int,
                image_shapes: Mapping[str, Sequence[int]], actions_per_chunk: int = 1,
                sampler: str = "clip-x0", max_action: float = 5.0,
-               name: str = "octo", info: Mapping[str, Any] | None = None):
+               name: str = "octo", info: Mapping[str, Any] | None = None,
+               render: Mapping[str, Any] | None = None):
     if not 1 <= actions_per_chunk <= action_horizon:
       raise ValueError(f"OctoPolicy: actions_per_chunk must be in [1, {action_horizon}], got "
                        f"{actions_per_chunk} (--actions-per-chunk)")
     self.name = name
+    self.render = dict(render or {})  # BatchRenderer kwargs of the training frames' look
     self.module, self.params = module, params
     self.tasks = jax.tree.map(jnp.asarray, dict(tasks))
     self.window, self.horizon, self.action_dim = int(window), int(action_horizon), int(action_dim)
@@ -243,7 +245,7 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
                     action_dim=int(head.get("action_dim", 7)),
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
                     sampler=sampler, max_action=float(head.get("max_action", 5.0)),
-                    name=name, info=info)
+                    name=name, info=info, render=cfg.get("finetune", {}).get("render"))
 
 
 # ------------------------------------------------------------------- loaders
