@@ -155,8 +155,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   from mjx_octo.octo import OctoModel
   assert [c["step"] for c in list_checkpoints("octo", str(run))] == [2]
   pol = build_policy("octo", str(run / "checkpoints" / "2"))
-  assert pol.render == {"shadows": False, "offsamples": 0}
-  assert build_policy("octo", str(run / "export")).render == pol.render
+  assert pol.render_kwargs == {"shadows": False, "offsamples": 0}
+  assert build_policy("octo", str(run / "export")).render_kwargs == pol.render_kwargs
   exported = OctoModel.load_pretrained(run / "export")
   assert exported.dataset_statistics["action"]["mean"].shape == (7,)
   flat = lambda t: {jax.tree_util.keystr(p): np.asarray(x) for p, x in

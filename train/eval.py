@@ -151,7 +151,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       needs_images = bool(policy.needs_images)
       if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):
         from render.batch_renderer import BatchRenderer
-        look = dict(getattr(policy, "render", None) or {})
+        look = dict(getattr(policy, "render_kwargs", None) or {})
         renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
                                  **look)
         if look:

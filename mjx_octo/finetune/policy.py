@@ -125,7 +125,7 @@ class OctoPolicy:
       raise ValueError(f"OctoPolicy: actions_per_chunk must be in [1, {action_horizon}], got "
                        f"{actions_per_chunk} (--actions-per-chunk)")
     self.name = name
-    self.render = dict(render or {})  # BatchRenderer kwargs of the training frames' look
+    self.render_kwargs = dict(render or {})  # BatchRenderer kwargs of the training frames' look
     self.module, self.params = module, params
     self.tasks = jax.tree.map(jnp.asarray, dict(tasks))
     self.window, self.horizon, self.action_dim = int(window), int(action_horizon), int(action_dim)
