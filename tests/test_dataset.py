@@ -219,6 +219,7 @@ def test_collect_demos_end_to_end(tmp_path):
   assert ds.num_episodes == 3 and ds.num_frames == summary["num_frames"] == 15
   assert ds.images("overhead").shape == (15, 256, 256, 3) and ds.images("wrist").shape == (15, 128, 128, 3)
   assert ds.meta["provenance"]["seed"] == 1 and ds.meta["provenance"]["deterministic"] is False
+  assert ds.meta["provenance"]["action_noise"] == 0.0
   # the look an eval must reproduce; a dataset without the record means the defaults
   from mjx_octo.dataset.format import render_settings
   assert render_settings(ds.meta) == render_settings({}) == {"shadows": False, "offsamples": None}
@@ -238,3 +239,5 @@ def test_collect_demos_end_to_end(tmp_path):
   np.testing.assert_array_equal(w, ds.images("wrist")[[0, 7]])
   with pytest.raises(SystemExit, match="--overwrite"):
     main(args)
+  with pytest.raises(SystemExit, match="--action-noise"):
+    main(args + ["--action-noise", "-1"])

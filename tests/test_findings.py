@@ -17,7 +17,8 @@ from train.collect_demos import CollectDemosConfig
 from train.eval import EvalConfig
 
 REPO = Path(__file__).resolve().parents[1]
-PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_cpu_smoke")
+PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
+           "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -130,6 +131,9 @@ def test_shipped_presets_plan(name):
     assert [s["demos"]["num_episodes"] for s in steps] == [100, 300, 1000, 3000]
   if name == "finding_cameras":
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
+  if name == "finding_dart":  # two datasets, the second executed with noise
+    assert steps[0]["demos_dir"] != steps[1]["demos_dir"]
+    assert steps[1]["demos_args"][steps[1]["demos_args"].index("--action-noise") + 1] == "0.3"
 
 
 # ------------------------------------------------------------------ report pieces

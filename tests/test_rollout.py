@@ -144,3 +144,28 @@ def test_episode_boundaries_and_applied_action():
   frames_all, eps_all = r.flatten(keep_failures=True)
   assert frames_all["action"].shape[0] == r.length.sum() and eps_all["start"].size == 16
 
+
+
+def test_action_noise_perturbs_the_path_not_the_labels():
+  """DART: the env executes noisy actions; each label is the teacher's action at the state seen."""
+  import pytest
+  clean = _roll(deterministic=True)
+  noisy = _roll(deterministic=True, action_noise=0.3)
+  assert noisy.action_noise == 0.3 and noisy.summary()["action_noise"] == 0.3
+  np.testing.assert_array_equal(noisy.target, clean.target)  # same episodes
+  np.testing.assert_array_equal(noisy.teacher_action[:, 0], clean.teacher_action[:, 0])
+  assert not np.allclose(noisy.qpos[:, 1], clean.qpos[:, 1])  # the path moved off the mean's
+  # labels are the (deterministic) teacher's at every recorded state, not the executed action
+  mean = jax.vmap(lambda o: POLICY.act(o, jax.random.PRNGKey(0), True))
+  for e in range(noisy.num_episodes):
+    n = noisy.length[e]
+    np.testing.assert_allclose(noisy.teacher_action[e, :n], mean(noisy.state[e, :n]), rtol=1e-6)
+    delta = np.clip(noisy.qpos[e, :n] + SCALE * noisy.teacher_action[e, :n], LO, HI) - noisy.qpos[e, :n]
+    np.testing.assert_allclose(noisy.action[e, :n], delta, atol=1e-6)
+    if n > 1:  # and the env did not apply them: the next frame is off the labelled delta
+      assert not np.allclose(noisy.qpos[e, 1:n] - noisy.qpos[e, :n - 1], noisy.action[e, :n - 1],
+                             atol=1e-3)
+  assert _same(_roll(deterministic=True, action_noise=0.3), noisy)  # seeded
+  assert _same(_roll(deterministic=True, action_noise=0.0), clean)  # 0 is the plain rollout
+  with pytest.raises(ValueError, match="--action-noise"):
+    _roll(action_noise=-0.1)

@@ -30,6 +30,7 @@ class CollectDemosConfig:
   out: str = "runs/demos"  # dataset dir; written atomically, never half-complete
   num_episodes: int = 300  # episodes rolled out (one per env); kept ones are written
   deterministic: bool = False  # mean action instead of samples (stochastic demos generalise)
+  action_noise: float = 0.0  # DART: the env executes a + N(0, σ²) (clipped); labels stay a
   keep_failures: bool = False  # also write episodes that never reached the target
   seed: int = 0  # keys the targets and the action noise
   num_steps: int | None = None  # control steps per episode; None = the env's MAX_STEPS
@@ -85,6 +86,8 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
 
   if not cfg.teacher:
     raise SystemExit("--teacher DIR is required (a teacher saved by train.sac_brax)")
+  if not (np.isfinite(cfg.action_noise) and cfg.action_noise >= 0):
+    raise SystemExit(f"--action-noise must be a finite std >= 0, got {cfg.action_noise}")
   out = Path(cfg.out)
   try:
     check_target(out.absolute(), cfg.overwrite)
@@ -106,11 +109,14 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
     bar = _bar(cfg.num_episodes, "rollout", "ep", cfg.progress)
     rollouts = collect_rollouts(env, teacher, cfg.num_episodes, cfg.seed,
                                 deterministic=cfg.deterministic, num_steps=num_steps,
-                                chunk_size=cfg.chunk_size, progress=bar.update)
+                                chunk_size=cfg.chunk_size, action_noise=cfg.action_noise,
+                                progress=bar.update)
     bar.close()
     timings["rollout_s"] = rollouts.seconds
     summ = rollouts.summary()
     mode = "deterministic" if cfg.deterministic else "stochastic"
+    if cfg.action_noise > 0:
+      mode += f", executed with noise std {cfg.action_noise:g}"
     print(f"[collect_demos] teacher success {summ['num_success']}/{summ['num_episodes']} = "
           f"{100 * summ['success_rate']:.1f}% ({mode}, {num_steps} steps, "
           f"{summ['env_steps'] / rollouts.seconds:,.0f} env steps/s incl. compile)", flush=True)
@@ -150,6 +156,7 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
           "provenance": {
               "teacher": str(Path(cfg.teacher).absolute()), "seed": cfg.seed,
               "deterministic": cfg.deterministic, "keep_failures": cfg.keep_failures,
+              "action_noise": cfg.action_noise,
               "config": to_dict(cfg), "git_commit": _git_commit(),
               "versions": {"python": platform.python_version(), "jax": jax.__version__,
                            "mujoco": mujoco.__version__},

@@ -380,7 +380,8 @@ def dataset_facts(path: Path) -> dict[str, Any]:
   prov = meta.get("provenance", {})
   rollout = meta.get("collection", {}).get("rollout", {})
   return {"episodes": int(meta["num_episodes"]), "frames": int(meta["num_frames"]),
-          "mode": "deterministic" if prov.get("deterministic") else "stochastic",
+          "mode": ("deterministic" if prov.get("deterministic") else "stochastic") + (
+              f" + DART noise {prov['action_noise']:g}" if prov.get("action_noise") else ""),
           "rolled_out": rollout.get("num_episodes"), "teacher_success": rollout.get("success_rate")}
 
 

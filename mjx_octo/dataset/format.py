@@ -21,7 +21,8 @@ CHECKSUM_BLOCK_BYTES = 64 * 2**20  # crc32 per 64 MiB block of each file, header
 ACTION_DEFINITION = (
     "joint-position delta in radians actually commanded at this frame: "
     "clip(qpos + ACTION_SCALE * clip(a, -1, 1), joint_lo, joint_hi) - qpos, "
-    "with qpos the frame's joint positions and a the teacher's action")
+    "with qpos the frame's joint positions and a the teacher's action (with "
+    "provenance.action_noise > 0 the env executed a noisier command; the label stays a)")
 
 
 class DatasetError(ValueError):

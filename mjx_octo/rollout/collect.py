@@ -9,6 +9,11 @@ marked invalid.
 Every random draw is keyed by the episode's index (reset: ``fold_in(reset_key,
 e)``; action noise at step t: ``fold_in(fold_in(action_key, e), t)``), so an
 episode is the same whatever the chunk size or the number of episodes.
+
+``action_noise`` is DART-style noise injection (Laskey et al. 2017): the env executes
+``clip(a + action_noise * N(0, I), -1, 1)`` while the recorded labels stay the teacher's
+``a`` for the state it saw. The teacher's own corrections from the perturbed states are
+what a cloned policy lacks when it drifts off the demonstrated paths.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 # obs layout (docs/CONTRACTS.md): qpos[0:7], qvel[7:14], fingertip[14:17], target[17:20]
 QPOS, FINGERTIP, TARGET = slice(0, 7), slice(14, 17), slice(17, 20)
 DEFAULT_CHUNK = 4096
+_NOISE_SALT = 0x0DA27  # executed-action noise key = fold_in(policy key, salt)
 
 STEP_FIELDS = ("qpos", "target", "state", "action", "teacher_action", "distance", "success")
 
@@ -45,6 +51,7 @@ class Rollouts:
   final_distance: np.ndarray  # (E,) float32 env distance after the episode's last action
   seed: int = 0
   deterministic: bool = False
+  action_noise: float = 0.0   # std of the executed-action noise (labels are noise-free)
   seconds: float = 0.0        # wall time of the rollout (compile included)
 
   @property
@@ -67,7 +74,8 @@ class Rollouts:
             "mean_length_success": float(self.length[ok].mean()) if ok.any() else None,
             "mean_final_distance": float(self.final_distance.mean()) if self.num_episodes else 0.0,
             "env_steps": self.num_episodes * self.num_steps, "seconds": self.seconds,
-            "seed": self.seed, "deterministic": self.deterministic}
+            "seed": self.seed, "deterministic": self.deterministic,
+            "action_noise": self.action_noise}
 
   def flatten(self, keep_failures: bool = False) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Valid frames of kept episodes, concatenated: ``(frames, episodes)``.
@@ -107,7 +115,7 @@ def _env_constants() -> tuple[float, int]:
   return float(ACTION_SCALE), int(MAX_STEPS)
 
 
-def make_chunk_fn(env: Any, num_steps: int, action_scale: float
+def make_chunk_fn(env: Any, num_steps: int, action_scale: float, action_noise: float = 0.0
                   ) -> Callable[..., dict[str, jax.Array]]:
   """Jitted ``(policy, episode_ids, reset_key, action_key, deterministic) -> records``.
 
@@ -132,10 +140,15 @@ def make_chunk_fn(env: Any, num_steps: int, action_scale: float
       obs = state.obs
       keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(ep_keys, t)
       a = act(obs, keys)
+      executed = a
+      if action_noise > 0:  # static: without noise the program is the plain rollout
+        nkeys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, _NOISE_SALT)
+        noise = jax.vmap(lambda k: jax.random.normal(k, a.shape[-1:], a.dtype))(nkeys)
+        executed = jnp.clip(a + action_noise * noise, -1.0, 1.0)
       qpos = obs[:, QPOS]
       delta = jnp.clip(qpos + action_scale * jnp.clip(a, -1.0, 1.0), lo, hi) - qpos
       dist = jnp.linalg.norm(obs[:, FINGERTIP] - obs[:, TARGET], axis=-1)
-      nstate = step(state, a)
+      nstate = step(state, executed)
       done = nstate.done > 0
       reached = nstate.metrics["success"] > 0
       rec = {"qpos": qpos, "target": obs[:, TARGET], "state": obs, "action": delta,
@@ -157,29 +170,35 @@ def make_chunk_fn(env: Any, num_steps: int, action_scale: float
 _CHUNK_FNS: dict[tuple, tuple[Any, Callable]] = {}
 
 
-def cached_chunk_fn(env: Any, num_steps: int, action_scale: float) -> Callable:
+def cached_chunk_fn(env: Any, num_steps: int, action_scale: float,
+                    action_noise: float = 0.0) -> Callable:
   """``make_chunk_fn`` once per env object and settings (an MJX compile takes a while)."""
-  key = (id(env), num_steps, action_scale)
+  key = (id(env), num_steps, action_scale, action_noise)
   hit = _CHUNK_FNS.get(key)
   if hit is None or hit[0] is not env:  # the env is kept alive, so its id is not reused
-    hit = _CHUNK_FNS[key] = (env, make_chunk_fn(env, num_steps, action_scale))
+    hit = _CHUNK_FNS[key] = (env, make_chunk_fn(env, num_steps, action_scale, action_noise))
   return hit[1]
 
 
 def collect_rollouts(env: Any, policy: Any, num_episodes: int, seed: int = 0, *,
                      deterministic: bool = False, num_steps: int | None = None,
                      chunk_size: int | None = None, action_seed: int | None = None,
-                     action_scale: float | None = None,
+                     action_scale: float | None = None, action_noise: float = 0.0,
                      chunk_fn: Callable | None = None,
                      progress: Callable[[int], None] | None = None) -> Rollouts:
   """Roll ``policy`` out for ``num_episodes`` one-episode envs, ``chunk_size`` at a time.
 
   ``seed`` keys the resets (the targets) and, unless ``action_seed`` is given, the
-  action noise. ``deterministic`` uses the mean action. The last chunk is padded
-  to ``chunk_size`` so every chunk reuses one compiled program.
+  action noise. ``deterministic`` uses the mean action; ``action_noise`` perturbs
+  only what the env executes (module docstring). The last chunk is padded to
+  ``chunk_size`` so every chunk reuses one compiled program.
   """
   if num_episodes < 1:
     raise ValueError(f"collect_rollouts: --num-episodes must be >= 1, got {num_episodes}")
+  action_noise = float(action_noise)
+  if not (math.isfinite(action_noise) and action_noise >= 0):
+    raise ValueError(f"collect_rollouts: --action-noise must be a finite std >= 0, got "
+                     f"{action_noise}")
   if action_scale is None or num_steps is None:
     scale0, steps0 = _env_constants()
     action_scale = scale0 if action_scale is None else action_scale
@@ -187,7 +206,7 @@ def collect_rollouts(env: Any, policy: Any, num_episodes: int, seed: int = 0, *,
   chunk = min(num_episodes, chunk_size or DEFAULT_CHUNK)
   if chunk < 1:
     raise ValueError(f"collect_rollouts: chunk_size must be >= 1, got {chunk_size}")
-  fn = chunk_fn or cached_chunk_fn(env, num_steps, action_scale)
+  fn = chunk_fn or cached_chunk_fn(env, num_steps, action_scale, action_noise)
   reset_key = jax.random.fold_in(jax.random.PRNGKey(seed), 0)
   action_key = jax.random.fold_in(jax.random.PRNGKey(seed if action_seed is None else action_seed), 1)
   t0 = time.perf_counter()
@@ -202,4 +221,5 @@ def collect_rollouts(env: Any, policy: Any, num_episodes: int, seed: int = 0, *,
   cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   return Rollouts(**{k: cat[k] for k in (*STEP_FIELDS, "valid", "length", "episode_success",
                                          "final_distance")},
-                  seed=seed, deterministic=bool(deterministic), seconds=time.perf_counter() - t0)
+                  seed=seed, deterministic=bool(deterministic), action_noise=action_noise,
+                  seconds=time.perf_counter() - t0)
