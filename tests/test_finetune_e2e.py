@@ -114,6 +114,39 @@ def test_policy_history_window_chunks_and_units():
                image_shapes=shapes, sampler="ddim")
 
 
+class _NoisyHead:
+  def predict_action(self, out, rng=None, train=False, clip_x0=None):
+    n = out["obs"]["image_primary"].shape[0]
+    return 1e-5 * jax.random.normal(rng, (n, 4, 7))  # tiny: the env action stays unclipped
+
+
+class NoisyModule(FakeModule):
+  heads = {"action": _NoisyHead()}
+
+
+def test_policy_num_samples_averages_denoised_chunks():
+  from mjx_octo.finetune.policy import OctoPolicy
+  shapes = {"image_primary": (4, 4, 3)}
+  obs = {"image_primary": np.zeros((3, 4, 4, 3), np.uint8)}
+  key = jax.random.PRNGKey(7)
+  head = _NoisyHead()
+  chunks = [head.predict_action({"obs": obs}, rng=k) for k in jax.random.split(key, 8)]
+
+  def first_action(num_samples):
+    pol = OctoPolicy(NoisyModule(), {}, {}, np.zeros(7), np.ones(7), window=1, action_horizon=4,
+                     action_dim=7, image_shapes=shapes, num_samples=num_samples)
+    return np.asarray(pol.act(pol.init_carry(3), obs, key)[1]) * 0.1  # back to normalised
+
+  np.testing.assert_allclose(first_action(8), np.mean(chunks, axis=0)[:, 0], rtol=1e-5, atol=1e-12)
+  np.testing.assert_allclose(first_action(1), head.predict_action({"obs": obs}, rng=key)[:, 0],
+                             rtol=1e-5, atol=1e-12)
+  # the mean of 8 standard normals has a third of one sample's spread
+  assert np.std(first_action(8)) < 0.6 * np.std(first_action(1))
+  with pytest.raises(ValueError, match="--num-samples"):
+    OctoPolicy(NoisyModule(), {}, {}, np.zeros(7), np.ones(7), window=1, action_horizon=4,
+               action_dim=7, image_shapes=shapes, num_samples=0)
+
+
 @pytest.mark.slow
 def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   pytest.importorskip("mjx_octo.envs")

@@ -37,6 +37,7 @@ class EvalConfig:
   deterministic: bool = True  # teacher: mean action; --stochastic samples
   actions_per_chunk: int = 1  # Octo: actions executed from each predicted chunk
   sampler: str = "clip-x0"  # Octo diffusion update: clip-x0 (predicted x0 clipped) | official
+  num_samples: int = 1  # Octo: average this many denoised chunks per step (less sampling noise)
   video_episodes: int = 4  # episodes in the MP4 (half failures when there are any); 0 = none
   video_fps: int = 20
   gl_backend: str = "osmesa"  # osmesa (CPU) or egl (GPU hosts)
@@ -123,6 +124,8 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   seeds = parse_seeds(cfg.seeds)
   if cfg.num_envs < 1:
     raise SystemExit(f"--num-envs must be >= 1, got {cfg.num_envs}")
+  if cfg.num_samples < 1:
+    raise SystemExit(f"--num-samples must be >= 1, got {cfg.num_samples}")
   for mod in cfg.policy_module:
     importlib.import_module(mod)
   out = Path(cfg.out)
@@ -140,7 +143,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
     ckpts = [{"step": None, "checkpoint": cfg.checkpoint, "loss": None}]
 
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
-                 sampler=cfg.sampler,
+                 sampler=cfg.sampler, num_samples=cfg.num_samples,
                  seed=seeds[0])
   renderer = None
   curve, records, results, policy = [], [], [], None

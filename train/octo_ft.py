@@ -297,7 +297,7 @@ class Evaluator:
     if parallel_size(params) > 1:  # the policy runs on one device
       params = parallel.local_copy(params)
     policy = policy_from_model(self.model, params, actions_per_chunk=cfg.actions_per_chunk,
-                               sampler=cfg.sampler,
+                               sampler=cfg.sampler, num_samples=cfg.eval_num_samples,
                                tasks=self.tasks, stats=(self.mean, self.std), name="octo",
                                info={"training": f"finetuned {step} steps"})
     t0 = time.perf_counter()

@@ -94,6 +94,7 @@ class FinetuneConfig:
   eval_seed: int = 1000  # targets/start states of the closed-loop episodes
   actions_per_chunk: int = 1  # actions executed from each sampled chunk before replanning
   sampler: str = "clip-x0"  # eval diffusion update: clip-x0 (predicted x0 clipped) | official
+  eval_num_samples: int = 1  # eval: average this many denoised chunks per step
   video_episodes: int = 4  # episodes in the MP4 (0 = none)
   render_workers: int | None = None  # None = automatic
   gl_backend: str | None = None  # osmesa | egl; None = $MUJOCO_GL, else egl on GPU, osmesa on CPU
@@ -121,6 +122,8 @@ class FinetuneConfig:
         (1 <= self.actions_per_chunk <= self.action_horizon,
          f"--actions-per-chunk must be in [1, --action-horizon={self.action_horizon}] "
          f"(got {self.actions_per_chunk})"),
+        (self.eval_num_samples >= 1,
+         f"--eval-num-samples must be >= 1 (got {self.eval_num_samples})"),
         (self.sampler in SAMPLERS,
          f"--sampler must be one of {', '.join(SAMPLERS)} (got {self.sampler!r})"),
         (len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),

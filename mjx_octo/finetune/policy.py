@@ -55,17 +55,26 @@ def check_sampler(sampler: str) -> str:
   return sampler
 
 
-def _sample_chunk(module, params, obs, tasks, key, clip_x0):
-  """(N, horizon, action_dim) normalised actions for the last window step."""
+def _sample_chunk(module, params, obs, tasks, key, clip_x0, num_samples: int = 1):
+  """(N, horizon, action_dim) normalised actions for the last window step.
+
+  ``num_samples > 1`` averages that many denoised chunks from one transformer pass: less
+  sampling noise in each action, at the price of averaging distinct modes if there are any.
+  """
   def body(mdl):
     out = mdl.octo_transformer(obs, tasks, obs["timestep_pad_mask"], train=False)
-    return mdl.heads["action"].predict_action(out, rng=key, train=False, clip_x0=clip_x0)
+    head = mdl.heads["action"]
+    if num_samples == 1:
+      return head.predict_action(out, rng=key, train=False, clip_x0=clip_x0)
+    keys = jax.random.split(key, num_samples)
+    chunks = jax.vmap(lambda k: head.predict_action(out, rng=k, train=False, clip_x0=clip_x0))(keys)
+    return chunks.mean(axis=0)
   return module.apply({"params": params}, method=body)
 
 
 def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
-                 clip_x0: float | None):
-  cache_key = (id(module), window, k, cams, clip_x0)
+                 clip_x0: float | None, num_samples: int = 1):
+  cache_key = (id(module), window, k, cams, clip_x0, num_samples)
   hit = _PROGRAMS.get(cache_key)
   if hit is not None and hit[0] is module:
     return hit[1]
@@ -87,7 +96,7 @@ def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
     tasks_n = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape[1:]), tasks)
 
     def plan(_):
-      return _sample_chunk(module, params, obs, tasks_n, key, clip_x0)
+      return _sample_chunk(module, params, obs, tasks_n, key, clip_x0, num_samples)
 
     if k == 1:
       chunk = plan(None)
@@ -118,7 +127,7 @@ class OctoPolicy:
   def __init__(self, module: Any, params: Any, tasks: Mapping[str, Any], action_mean: Any,
                action_std: Any, *, window: int, action_horizon: int, action_dim: int,
                image_shapes: Mapping[str, Sequence[int]], actions_per_chunk: int = 1,
-               sampler: str = "clip-x0", max_action: float = 5.0,
+               sampler: str = "clip-x0", max_action: float = 5.0, num_samples: int = 1,
                name: str = "octo", info: Mapping[str, Any] | None = None,
                render: Mapping[str, Any] | None = None):
     if not 1 <= actions_per_chunk <= action_horizon:
@@ -131,6 +140,9 @@ class OctoPolicy:
     self.window, self.horizon, self.action_dim = int(window), int(action_horizon), int(action_dim)
     self.k = int(actions_per_chunk)
     self.sampler = check_sampler(sampler)
+    if int(num_samples) < 1:
+      raise ValueError(f"OctoPolicy: num_samples must be >= 1, got {num_samples} (--num-samples)")
+    self.num_samples = int(num_samples)
     clip_x0 = float(max_action) if sampler == "clip-x0" else None
     self.image_shapes = {k: tuple(v) for k, v in image_shapes.items()}  # "image_primary" -> (H,W,3)
     mean, std = (np.asarray(x, np.float32).reshape(-1) for x in (action_mean, action_std))
@@ -142,9 +154,10 @@ class OctoPolicy:
     cams = ["overhead" if c == "image_primary" else c.removeprefix("image_")
             for c in self.image_shapes]
     self.info = {"params": _param_count(params), "input": "+".join(cams), "training": "",
-                 "sampler": sampler, **dict(info or {})}
+                 "sampler": sampler, **({"num_samples": self.num_samples} if self.num_samples > 1
+                                        else {}), **dict(info or {})}
     self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)),
-                             clip_x0)
+                             clip_x0, self.num_samples)
     self._resize_logged: set[str] = set()
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
@@ -230,7 +243,7 @@ def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.nda
 
 
 def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int = 1,
-                      sampler: str = "clip-x0",
+                      sampler: str = "clip-x0", num_samples: int = 1,
                       tasks: Mapping[str, Any] | None = None, stats: Any = None,
                       name: str = "octo", info: Mapping[str, Any] | None = None) -> OctoPolicy:
   """An OctoPolicy for ``model`` (an ``OctoModel``), optionally with other ``params``."""
@@ -245,7 +258,7 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
                     action_dim=int(head.get("action_dim", 7)),
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
                     sampler=sampler, max_action=float(head.get("max_action", 5.0)),
-                    name=name, info=info, render=cfg.get("finetune", {}).get("render"))
+                    num_samples=num_samples, name=name, info=info, render=cfg.get("finetune", {}).get("render"))
 
 
 # ------------------------------------------------------------------- loaders
@@ -304,7 +317,7 @@ def load_model_and_params(path: str | Path) -> tuple[Any, Any, int | None]:
 
 
 def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, sampler: str = "clip-x0",
-                     **_: Any) -> OctoPolicy:
+                     num_samples: int = 1, **_: Any) -> OctoPolicy:
   """``--policy octo --checkpoint DIR``: a finetuned model of ours."""
   if checkpoint is None:
     raise ValueError("--policy octo needs --checkpoint DIR (a train.octo_ft run dir, one of its "
@@ -314,12 +327,12 @@ def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, sampler
   info = {"training": f"finetuned {step} steps" if step else "finetuned",
           "checkpoint": str(checkpoint), **{k: ft[k] for k in ("model", "pretrained") if k in ft}}
   return policy_from_model(model, params, actions_per_chunk=actions_per_chunk, sampler=sampler,
-                           name="octo", info=info)
+                           num_samples=num_samples, name="octo", info=info)
 
 
 def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 1,
                                model: str = "octo_small", sampler: str = "clip-x0",
-                               **_: Any) -> OctoPolicy:
+                               num_samples: int = 1, **_: Any) -> OctoPolicy:
   """``--policy octo-zero-shot``: pretrained backbone (or a fresh preset), untrained 7-dim head.
 
   Actions are denormalised with the checkpoint's statistics when it has 7-dim ones, else
@@ -344,7 +357,7 @@ def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 
   except (ValueError, KeyError, TypeError):
     mean, std = np.zeros(7, np.float32), np.ones(7, np.float32)
   return policy_from_model(m, actions_per_chunk=actions_per_chunk, stats=(mean, std),
-                           sampler=sampler, name="octo-zero-shot",
+                           sampler=sampler, num_samples=num_samples, name="octo-zero-shot",
                            info={"training": "0 (backbone loaded, head untrained)" if checkpoint
                                  else "0 (random init)"})
 
