@@ -16,6 +16,9 @@ stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_defaul
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft
 stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
+stage eval_k16 90 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
+  --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
+  --out $R/eval_octo_k16 --name "Octo finetuned (mean of 16 samples)"
 stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
@@ -26,10 +29,11 @@ stage eval_official 60 python3 -m train.eval --policy octo --checkpoint $R/ft --
   --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
   --out $R/eval_octo_official --name "Octo finetuned (official sampler)"
 stage octo 100 python3 bench/bench_octo.py --presets octo_base --time-budget-s 70 --out $R/bench_octo.json
-python3 -m train.eval --tables-from $R/eval_teacher $R/eval_octo $R/eval_octo_more $R/eval_octo_official \
-  > $R/table.md 2>&1
+done_evals=$(for d in eval_teacher eval_octo eval_octo_more eval_octo_k16 eval_octo_official; do
+  [ -f $R/$d/summary.json ] && echo $R/$d; done)  # a skipped stage leaves no row
+[ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack
 echo; echo "[gpu] stages:"; cat $R/stages.txt
 grep -h '"steps"\|status\|steps_per_s_overall\|final_loss' $R/ft/results.json 2>/dev/null | head
-cat $R/table.md
+cat $R/table.md 2>/dev/null
 for f in env demos ft; do echo "--- $f"; tail -n 6 $R/logs/$f.log 2>/dev/null | cut -c1-220; done
