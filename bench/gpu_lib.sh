@@ -3,6 +3,7 @@
 # T0), so a failure or overrun in one stage still leaves the others' numbers. After every
 # stage the run dir R is tarred (without datasets or checkpoints) into $OUT/<name>.tgz.
 T0=$(date +%s)
+rm -rf "$R"  # a warm machine may hold an earlier call's run: no stale rows or resumes
 mkdir -p "$R/logs"
 left() { echo $(( ${DEADLINE:-570} - ($(date +%s) - T0) )); }
 pack() {

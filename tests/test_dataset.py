@@ -179,6 +179,15 @@ def test_fast_verify_skips_image_checksums_only(ds_path):
     load_dataset(ds_path, verify="fast")
 
 
+def test_render_settings_read_from_provenance():
+  from mjx_octo.dataset.format import render_settings
+  meta = {"provenance": {"renderer": {"backend": "egl", "shadows": True, "offsamples": 0}}}
+  assert render_settings(meta) == {"shadows": True, "offsamples": 0}
+  assert render_settings({"provenance": {"renderer": {"offsamples": 8}}}) == {
+      "shadows": False, "offsamples": 8}
+  assert render_settings({}) == {"shadows": False, "offsamples": None}
+
+
 def test_contact_sheet(ds_path, tmp_path):
   from PIL import Image
 

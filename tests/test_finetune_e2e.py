@@ -115,9 +115,9 @@ def test_policy_history_window_chunks_and_units():
 
 
 class _NoisyHead:
-  def predict_action(self, out, rng=None, train=False, clip_x0=None):
-    n = out["obs"]["image_primary"].shape[0]
-    return 1e-5 * jax.random.normal(rng, (n, 4, 7))  # tiny: the env action stays unclipped
+  def predict_action(self, out, rng=None, train=False, clip_x0=None, sample_shape=()):
+    n = out["obs"]["image_primary"].shape[0]  # tiny values: the env action stays unclipped
+    return 1e-5 * jax.random.normal(rng, (*sample_shape, n, 4, 7))
 
 
 class NoisyModule(FakeModule):
@@ -130,7 +130,7 @@ def test_policy_num_samples_averages_denoised_chunks():
   obs = {"image_primary": np.zeros((3, 4, 4, 3), np.uint8)}
   key = jax.random.PRNGKey(7)
   head = _NoisyHead()
-  chunks = [head.predict_action({"obs": obs}, rng=k) for k in jax.random.split(key, 8)]
+  chunks = head.predict_action({"obs": obs}, rng=key, sample_shape=(8,))  # (8, N, 4, 7)
 
   def first_action(num_samples):
     pol = OctoPolicy(NoisyModule(), {}, {}, np.zeros(7), np.ones(7), window=1, action_horizon=4,

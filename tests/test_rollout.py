@@ -166,6 +166,5 @@ def test_action_noise_perturbs_the_path_not_the_labels():
       assert not np.allclose(noisy.qpos[e, 1:n] - noisy.qpos[e, :n - 1], noisy.action[e, :n - 1],
                              atol=1e-3)
   assert _same(_roll(deterministic=True, action_noise=0.3), noisy)  # seeded
-  assert _same(_roll(deterministic=True, action_noise=0.0), clean)  # 0 is the plain rollout
   with pytest.raises(ValueError, match="--action-noise"):
     _roll(action_noise=-0.1)

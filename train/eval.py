@@ -150,6 +150,9 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   try:
     for i, c in enumerate(ckpts):
       policy = build_policy(cfg.policy, c["checkpoint"], **options)
+      if cfg.num_samples > 1 and not hasattr(policy, "num_samples"):
+        raise SystemExit(f"--num-samples {cfg.num_samples}: --policy {cfg.policy} does not "
+                         "sample diffusion chunks (Octo policies only)")
       last = i == len(ckpts) - 1
       needs_images = bool(policy.needs_images)
       if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):

@@ -312,6 +312,7 @@ class Evaluator:
     r = self.renderer()
     doc = {"step": step, "final": final, "summary": summary, "episodes": episodes,
            "render": {"shadows": r.shadows, "offsamples": r.offsamples},
+           "sampler": cfg.sampler, "num_samples": cfg.eval_num_samples,
            "wall_s": time.perf_counter() - t0}
     if jax.process_index() == 0:
       write_json(self.out / "eval" / f"step_{step:07d}.json", doc)
@@ -391,6 +392,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     raise InputMismatch(str(e)) from e
   check_dataset(arrays, cfg, str(ds.path))
   meta = run_meta(cfg, arrays, model_input_shapes(cfg))
+  meta["render"] = fmt.render_settings(ds.meta)  # a resume on re-rendered data gets a note
   ck = ckpt_lib.Checkpointer(out / "checkpoints", keep=cfg.keep)
   resume_step = ck.latest_step()
   if resume_step is not None:
@@ -408,7 +410,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   dtype = compute_dtype(cfg.bf16)
   model, how = build_model(cfg, arrays, dtype, stats)
   log.info("%s", how)
-  model.config["finetune"]["render"] = fmt.render_settings(ds.meta)  # eval renders alike
+  model.config["finetune"]["render"] = meta["render"]  # eval renders as the data was
   model = choose_attention(cfg, model, dtype, per_device)
   frozen_keys = tuple(cfg.optim.frozen_keys)
   counts = count_params(model.params, frozen_keys)

@@ -66,8 +66,8 @@ def _sample_chunk(module, params, obs, tasks, key, clip_x0, num_samples: int = 1
     head = mdl.heads["action"]
     if num_samples == 1:
       return head.predict_action(out, rng=key, train=False, clip_x0=clip_x0)
-    keys = jax.random.split(key, num_samples)
-    chunks = jax.vmap(lambda k: head.predict_action(out, rng=k, train=False, clip_x0=clip_x0))(keys)
+    chunks = head.predict_action(out, rng=key, train=False, clip_x0=clip_x0,
+                                 sample_shape=(num_samples,))
     return chunks.mean(axis=0)
   return module.apply({"params": params}, method=body)
 
@@ -242,6 +242,18 @@ def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.nda
   return np.asarray(act["mean"], np.float32), np.asarray(act["std"], np.float32)
 
 
+def _render_look(config: Mapping[str, Any]) -> dict[str, Any] | None:
+  """The training frames' look from a finetuned config; None (renderer defaults) otherwise."""
+  ft = config.get("finetune")
+  if ft is None:  # not one of our finetunes (a pretrained checkpoint): nothing to match
+    return None
+  if "render" not in ft:
+    log.warning("OctoPolicy: this model's config has no finetune.render (made before it was "
+                "recorded); rendering with the defaults (no shadows, the model's MSAA), which "
+                "may differ from its training frames")
+  return ft.get("render")
+
+
 def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int = 1,
                       sampler: str = "clip-x0", num_samples: int = 1,
                       tasks: Mapping[str, Any] | None = None, stats: Any = None,
@@ -258,7 +270,7 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
                     action_dim=int(head.get("action_dim", 7)),
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
                     sampler=sampler, max_action=float(head.get("max_action", 5.0)),
-                    num_samples=num_samples, name=name, info=info, render=cfg.get("finetune", {}).get("render"))
+                    num_samples=num_samples, name=name, info=info, render=_render_look(cfg))
 
 
 # ------------------------------------------------------------------- loaders
