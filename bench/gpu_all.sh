@@ -13,8 +13,8 @@ stage demos 150 python3 bench/bench_demos.py --teacher mjx_octo/pretrained/teach
   --num-envs 300,1000,10000 --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos.json
 stage ft_bench 130 python3 bench/bench_finetune.py --presets octo_base,octo_small,octo_tiny --batch-sizes 16 \
   --steps 200 --steps-per-call 10 --out $R/bench_ft.json
-stage octo 130 python3 bench/bench_octo.py --presets octo_base --time-budget-s 100 --out $R/bench_octo.json
-stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 --out $R/bench_render.json
+stage_octo_base 130 100
+stage_render
 pack
 echo; echo "[gpu_all] stages:"; cat $R/stages.txt
 for f in sac ft_bench octo render demos; do echo "--- $f"; tail -n 14 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

@@ -16,7 +16,7 @@ stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_defaul
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft
 stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
-stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
+stage_env
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
 stage eval_octo_more 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2} \
@@ -28,7 +28,7 @@ stage eval_official 60 python3 -m train.eval --policy octo --checkpoint $R/ft --
 stage eval_k16 90 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
   --out $R/eval_octo_k16 --name "Octo finetuned (mean of 16 samples)"
-stage octo 100 python3 bench/bench_octo.py --presets octo_base --time-budget-s 70 --out $R/bench_octo.json
+stage_octo_base 100 70
 done_evals=$(for d in eval_teacher eval_octo eval_octo_more eval_octo_k16 eval_octo_official; do
   [ -f $R/$d/summary.json ] && echo $R/$d; done)  # a skipped stage leaves no row
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1

@@ -10,6 +10,14 @@ pack() {
   tar czf "$OUT/${PACK:-all}.tgz" -C "$R" --exclude=demos --exclude='*.npy' \
     --exclude=checkpoints --exclude=export --exclude=model . 2>/dev/null
 }
+# Stages that more than one script runs.
+stage_env() { stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 \
+  --out "$R/bench_env.json"; }
+stage_render() { stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 \
+  --out "$R/bench_render.json"; }
+stage_octo_base() {  # stage_octo_base SECONDS BENCH_BUDGET_S
+  stage octo "$1" python3 bench/bench_octo.py --presets octo_base --time-budget-s "$2" \
+    --out "$R/bench_octo.json"; }
 stage() {  # stage NAME SECONDS CMD...
   local name=$1 secs=$2; shift 2
   local l; l=$(left); (( secs > l )) && secs=$l

@@ -6,11 +6,11 @@ set -u
 R=/tmp/short PACK=short
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
-stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 --out $R/bench_env.json
+stage_env
 stage demos 110 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 300,10000 \
   --e2e-episodes 300 --gl-backend egl --out $R/bench_demos.json
-stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 --out $R/bench_render.json
-stage octo 100 python3 bench/bench_octo.py --presets octo_base --time-budget-s 70 --out $R/bench_octo.json
+stage_render
+stage_octo_base 100 70
 pack
 echo; echo "[gpu_short] stages:"; cat $R/stages.txt
 for f in env demos render octo; do echo "--- $f"; tail -n 12 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

@@ -217,6 +217,11 @@ class BatchRenderer:
     self._finalizer()
 
   @property
+  def look(self) -> dict:
+    """The settings that change pixels beyond the sizes (the kwargs to render alike again)."""
+    return {"shadows": self.shadows, "offsamples": self.offsamples}
+
+  @property
   def sizes(self) -> tuple[int, ...]:
     return tuple(size for _, size in self.cameras)
 

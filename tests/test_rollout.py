@@ -13,6 +13,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from brax.envs.base import State
 
 from mjx_octo.rollout import collect_rollouts
@@ -145,10 +146,8 @@ def test_episode_boundaries_and_applied_action():
   assert frames_all["action"].shape[0] == r.length.sum() and eps_all["start"].size == 16
 
 
-
 def test_action_noise_perturbs_the_path_not_the_labels():
   """DART: the env executes noisy actions; each label is the teacher's action at the state seen."""
-  import pytest
   clean = _roll(deterministic=True)
   noisy = _roll(deterministic=True, action_noise=0.3)
   assert noisy.action_noise == 0.3 and noisy.summary()["action_noise"] == 0.3

@@ -80,14 +80,16 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
   from mjx_octo.dataset import format as fmt
   from mjx_octo.dataset.writer import DatasetWriter, camera_meta, check_target, episode_meta
   from mjx_octo.envs import ACTION_SCALE, MAX_STEPS, SUCCESS_DIST, FrankaReach
-  from mjx_octo.rollout import collect_rollouts
+  from mjx_octo.rollout import check_action_noise, collect_rollouts
   from mjx_octo.teacher import load_teacher
   from render import BatchRenderer
 
   if not cfg.teacher:
     raise SystemExit("--teacher DIR is required (a teacher saved by train.sac_brax)")
-  if not (np.isfinite(cfg.action_noise) and cfg.action_noise >= 0):
-    raise SystemExit(f"--action-noise must be a finite std >= 0, got {cfg.action_noise}")
+  try:  # before the render pool starts
+    check_action_noise(cfg.action_noise)
+  except ValueError as e:
+    raise SystemExit(str(e)) from None
   out = Path(cfg.out)
   try:
     check_target(out.absolute(), cfg.overwrite)

@@ -161,10 +161,8 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
         renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
                                  **look)
         if look:
-          print(f"[eval] rendering as the training frames were: shadows "
-                f"{'on' if look.get('shadows') else 'off'}, MSAA "
-                f"{look.get('offsamples') if look.get('offsamples') is not None else 'model default'}",
-                flush=True)
+          print(f"[eval] rendering as the training frames were: {renderer.look} "
+                "(offsamples None = the model's MSAA)", flush=True)
       tag = f" checkpoint step {c['step']}" if c["step"] is not None else ""
       print(f"[eval] {cfg.name or policy.name}{tag}: {len(seeds)} seed(s) x {cfg.num_envs} envs, "
             f"cap {cfg.max_steps} steps", flush=True)
@@ -220,8 +218,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       "deterministic": cfg.deterministic, "info": info, "per_seed": per_seed,
       "pooled": pooled.to_dict(), "curve": curve if cfg.training_curve else None,
       "files": files, "device": _device_desc(), "config": to_dict(cfg),
-      "render": None if renderer is None else {"shadows": renderer.shadows,
-                                               "offsamples": renderer.offsamples},
+      "render": None if renderer is None else renderer.look,
       "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
       "wall_s": time.perf_counter() - t_start,
   }

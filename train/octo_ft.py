@@ -284,7 +284,8 @@ class Evaluator:
           "egl" if jax.default_backend() == "gpu" else "osmesa")
       p = self.image_shapes.get("image_primary", (256,))[0]
       w = self.image_shapes.get("image_wrist", (128,))[0]
-      look = dict(self.model.config.get("finetune", {}).get("render") or {})
+      from mjx_octo.finetune.policy import render_look
+      look = render_look(self.model.config) or {}
       self._renderer = BatchRenderer(num_workers=self.cfg.render_workers, backend=backend,
                                      overhead_size=int(p), wrist_size=int(w), **look)
     return self._renderer
@@ -309,9 +310,8 @@ class Evaluator:
                  "result": "SUCCESS" if r.success else "TIMEOUT", "steps": r.steps,
                  "final_distance": r.final_distance, "min_distance": r.min_distance}
                 for r in res.records()]
-    r = self.renderer()
     doc = {"step": step, "final": final, "summary": summary, "episodes": episodes,
-           "render": {"shadows": r.shadows, "offsamples": r.offsamples},
+           "render": self.renderer().look,
            "sampler": cfg.sampler, "num_samples": cfg.eval_num_samples,
            "wall_s": time.perf_counter() - t0}
     if jax.process_index() == 0:

@@ -34,7 +34,8 @@ class Policy(Protocol):
 
 
 # loader(checkpoint, **options) -> Policy. Options the eval CLI passes: deterministic (bool),
-# actions_per_chunk (int), sampler (str), num_samples (int), seed (int). A loader takes **_ so new options never break it.
+# actions_per_chunk (int), sampler (str), num_samples (int), seed (int). A loader takes **_ so
+# new options never break it.
 PolicyLoader = Callable[..., Policy]
 
 LAZY_LOADERS: dict[str, str] = {

@@ -242,7 +242,7 @@ def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.nda
   return np.asarray(act["mean"], np.float32), np.asarray(act["std"], np.float32)
 
 
-def _render_look(config: Mapping[str, Any]) -> dict[str, Any] | None:
+def render_look(config: Mapping[str, Any]) -> dict[str, Any] | None:
   """The training frames' look from a finetuned config; None (renderer defaults) otherwise."""
   ft = config.get("finetune")
   if ft is None:  # not one of our finetunes (a pretrained checkpoint): nothing to match
@@ -270,7 +270,7 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
                     action_dim=int(head.get("action_dim", 7)),
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
                     sampler=sampler, max_action=float(head.get("max_action", 5.0)),
-                    num_samples=num_samples, name=name, info=info, render=_render_look(cfg))
+                    num_samples=num_samples, name=name, info=info, render=render_look(cfg))
 
 
 # ------------------------------------------------------------------- loaders

@@ -180,6 +180,14 @@ def cached_chunk_fn(env: Any, num_steps: int, action_scale: float,
   return hit[1]
 
 
+def check_action_noise(action_noise: float) -> float:
+  """The executed-action noise std as a float; a ValueError naming the flag otherwise."""
+  action_noise = float(action_noise)
+  if not (math.isfinite(action_noise) and action_noise >= 0):
+    raise ValueError(f"--action-noise must be a finite std >= 0, got {action_noise}")
+  return action_noise
+
+
 def collect_rollouts(env: Any, policy: Any, num_episodes: int, seed: int = 0, *,
                      deterministic: bool = False, num_steps: int | None = None,
                      chunk_size: int | None = None, action_seed: int | None = None,
@@ -195,10 +203,7 @@ def collect_rollouts(env: Any, policy: Any, num_episodes: int, seed: int = 0, *,
   """
   if num_episodes < 1:
     raise ValueError(f"collect_rollouts: --num-episodes must be >= 1, got {num_episodes}")
-  action_noise = float(action_noise)
-  if not (math.isfinite(action_noise) and action_noise >= 0):
-    raise ValueError(f"collect_rollouts: --action-noise must be a finite std >= 0, got "
-                     f"{action_noise}")
+  action_noise = check_action_noise(action_noise)
   if action_scale is None or num_steps is None:
     scale0, steps0 = _env_constants()
     action_scale = scale0 if action_scale is None else action_scale
