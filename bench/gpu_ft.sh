@@ -3,14 +3,16 @@
 # throughput and the demo dataset's end-to-end time (issues 2/3). bench/gpu_all.sh has the rest.
 # Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
 # Usage on the device:  source bench/device_env.sh && FT_SECS=240 bash bench/gpu_ft.sh
-# FT_MODEL (octo_small) and FT_SECS (training seconds, --time-limit-s) scale it to the lease.
+# FT_MODEL (octo_small) and FT_SECS (training seconds, --time-limit-s) scale it to the lease;
+# DEMO_EPISODES (300, the seed's count) sets the demos: this teacher's episodes are ~3 frames, so
+# 300 episodes are ~900 frames, and on CPU 10x the episodes lifted octo_cpu from 12% to 58%.
 set -u
 R=/tmp/ft PACK=ft
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 SEEDS=${SEEDS:-0,1,2}  # the teacher; Octo runs seed 0, then MORE_SEEDS
 stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
-  --out $R/demos --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
+  --num-episodes ${DEMO_EPISODES:-300} --out $R/demos --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
 stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-240} --steps-per-call 50 \
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft
