@@ -1,6 +1,7 @@
 """Every preset in configs/ loads into the config its name prefix names, so a mistyped key in a
 shipped preset fails here rather than in a user's run."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -26,8 +27,12 @@ def test_shipped_preset_loads(name):
     assert "model" in load_config(name)
     return
   assert prefix in BY_PREFIX, f"configs/{name}.json: no config class for prefix {prefix!r}"
-  cfg = load_preset(BY_PREFIX[prefix], name)
-  assert cfg != BY_PREFIX[prefix](), f"configs/{name}.json changes nothing"
+  cls = BY_PREFIX[prefix]
+  cfg = load_preset(cls, name)
+  if any(f.name == "preset" for f in dataclasses.fields(cls)):  # load_preset records the name
+    assert cfg.preset == name
+    cfg = dataclasses.replace(cfg, preset=None)
+  assert cfg != cls(), f"configs/{name}.json changes nothing"
 
 
 def test_unknown_preset_key_names_the_file(tmp_path):
