@@ -13,9 +13,13 @@ TEACHER=mjx_octo/pretrained/teacher_sac
 SEEDS=${SEEDS:-0,1,2}  # the teacher; Octo runs seed 0, then MORE_SEEDS
 stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --num-episodes ${DEMO_EPISODES:-300} --out $R/demos --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
+# 100 fresh episodes on other targets (seed 7919) for the held-out loss beside the train loss
+stage val_demos 40 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
+  --num-episodes 100 --seed 7919 --out $R/val --gl-backend egl --no-progress
+VAL=(); [ -f $R/val/meta.json ] && VAL=(--val-dataset $R/val)
 stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-240} --steps-per-call 50 \
-  --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft
+  --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft "${VAL[@]}"
 stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
 stage_env
@@ -36,6 +40,6 @@ done_evals=$(for d in eval_teacher eval_octo eval_octo_more eval_octo_k16 eval_o
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack
 echo; echo "[gpu] stages:"; cat $R/stages.txt
-grep -h '"steps"\|status\|steps_per_s_overall\|final_loss' $R/ft/results.json 2>/dev/null | head
+grep -h '"steps"\|status\|steps_per_s_overall\|final_loss\|final_val_loss' $R/ft/results.json 2>/dev/null | head
 cat $R/table.md 2>/dev/null
 for f in env demos ft; do echo "--- $f"; tail -n 6 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

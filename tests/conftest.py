@@ -28,3 +28,18 @@ def octo_reference() -> Path:
   if ref is None:
     pytest.skip("Octo reference data not found: set MJX_OCTO_REFERENCE or place shared/ beside the repo")
   return ref
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _module_local_compile_cache():
+  """A persistent XLA cache that a finetune test turns on stays on for the whole process
+  (jax checks it once); end it with the module. Otherwise later modules (the SAC teacher's
+  large brax programs) write their CPU executables to it too, and one such write crashed the
+  suite once (a segfault in ``put_executable_and_time``)."""
+  import jax
+  before = jax.config.jax_compilation_cache_dir
+  yield
+  if jax.config.jax_compilation_cache_dir != before:
+    from jax._src import compilation_cache
+    jax.config.update("jax_compilation_cache_dir", before)
+    compilation_cache.reset_cache()

@@ -166,12 +166,19 @@ def test_training_curve(real_stack, tmp_path):
   run = tmp_path / "run"
   for step in (100, 200):
     make_tiny_teacher(run / "checkpoints" / str(step), seed=step)
-  (run / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "loss": 1.0 / s})
-                                               for s in (50, 100, 150, 200)))
+  (run / "metrics.jsonl").write_text("\n".join(json.dumps(
+      {"step": s, "loss": 1.0 / s, **({"val_loss": 2.0 / s} if s > 100 else {})})
+      for s in (50, 100, 150, 200)))
   s = main(["--policy", "teacher", "--checkpoint", str(run), "--training-curve",
             "--video-episodes", "0", "--out", str(tmp_path / "curve"), *COMMON])
   assert [c["step"] for c in s["curve"]] == [100, 200]
   assert [c["loss"] for c in s["curve"]] == [pytest.approx(0.01), pytest.approx(0.005)]
+  assert [c["val_loss"] for c in s["curve"]] == [None, pytest.approx(0.01)]  # none by step 100
+  md = (tmp_path / "curve" / "results.md").read_text()
+  rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[1:-1]]
+          for ln in md.splitlines() if ln.startswith("| 100") or ln.startswith("| 200")}
+  assert "held-out loss |" in md and rows["100"][-2:] == ["0.01", "—"]
+  assert rows["200"][-2:] == ["0.005", "0.01"]
   assert (tmp_path / "curve" / "success_curve.png").stat().st_size > 0
   recs = ep_io.read_csv(tmp_path / "curve" / "episodes.csv")
   assert sorted({r.checkpoint_step for r in recs}) == [100, 200] and len(recs) == 8

@@ -117,6 +117,27 @@ def test_plan_from_a_preset_file(tmp_path):
   preset.write_text(json.dumps({"variants": [{"name": "a", "ft": {"window": 0}}]}))
   with pytest.raises(ConfigError, match=r"--window must be >= 1"):
     F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+  preset.write_text(json.dumps({"variants": [{"name": "a", "ft": {"val_dataset": "x"}}]}))
+  with pytest.raises(ConfigError, match=r"key 'val_dataset' cannot be overridden .*'val_episodes'"):
+    F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+
+
+def test_plan_val_episodes_share_one_held_out_dataset(tmp_path):
+  variants = [{"name": "a", "demos": {"num_episodes": 3}}, {"name": "b"}]
+  base = ["--out", str(tmp_path / "o"), "--demo-seed", "5"]
+  cfg = dataclasses.replace(cli(F.FindingsConfig, base + ["--val-episodes", "7"]),
+                            variants=tuple(variants))
+  steps = F.plan(cfg)
+  val = steps[0]["val"]
+  assert all(s["val"] == val for s in steps)
+  assert val["demos"]["num_episodes"] == 7 and val["demos"]["seed"] == 5 + F.VAL_SEED_OFFSET
+  assert val["dir"].parent == tmp_path / "o" / "demos" and val["dir"].name.startswith("val_n7_")
+  assert val["dir"] not in {s["demos_dir"] for s in steps}
+  for s in steps:
+    f = s["ft_args"]
+    assert f[f.index("--val-dataset") + 1] == str(val["dir"])
+  cfg = dataclasses.replace(cli(F.FindingsConfig, base), variants=tuple(variants))
+  assert all(s["val"] is None and "--val-dataset" not in s["ft_args"] for s in F.plan(cfg))
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -168,6 +189,18 @@ def test_final_loss_table_plot_and_note(tmp_path):
   assert "tie" in F.loss_note([_row("a", 0.1, 0), _row("b", 0.2, 0)])
   png = F.loss_vs_success_plot(rows, tmp_path / "p.png", "t")
   assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  assert F.VAL_COLUMN not in lines[0] and F.loss_notes(rows) == note
+  # with held-out losses: a column after the train loss, a second note, a two-panel plot
+  rows[0]["ft"]["final_val_loss"], rows[1]["ft"]["final_val_loss"] = 0.9, 0.3
+  lines = F.findings_table(rows).splitlines()
+  cells = [c.strip() for c in lines[3].split("|")[1:-1]]
+  assert cells[2:4] == ["0.0500", "0.3000"] and F.table_columns(rows)[3] == F.VAL_COLUMN
+  notes = F.loss_notes(rows)
+  assert notes.startswith(note) and "Lowest held-out loss and highest success: " \
+      "'overhead + wrist'" in notes
+  import imageio.v3 as iio
+  wide = iio.imread(F.loss_vs_success_plot(rows, tmp_path / "p2.png", "t"))
+  assert wide.shape[1] > 1.8 * iio.imread(png).shape[1]
 
 
 # ------------------------------------------------------------------ end to end
@@ -208,11 +241,15 @@ def test_cpu_smoke_end_to_end(tmp_path, tmp_path_factory, capsys):
   # one dataset, made by the first variant and reused by the second
   d0, d1 = (r["demos"] for r in saved["rows"])
   assert d0["dir"] == d1["dir"] and (not d0["reused"]) and d1["reused"]
-  assert sorted(p.name for p in (out / "demos").iterdir() if not p.name.startswith(".")) == [
-      Path(d0["dir"]).name]
+  assert sorted(p.name for p in (out / "demos").iterdir() if not p.name.startswith(".")) == sorted(
+      [Path(d0["dir"]).name, Path(saved["val_demos"]["dir"]).name])
   assert d0["episodes"] >= 1 and d0["frames"] >= d0["episodes"] and d0["mode"] == "stochastic"
+  # the held-out demos (val_episodes 2): their own dataset, a loss for every variant
+  assert saved["val_demos"]["episodes"] == 2 and Path(saved["val_demos"]["dir"]).name.startswith(
+      "val_") and saved["columns"][3] == F.VAL_COLUMN
   for r in saved["rows"]:
     assert math.isfinite(r["ft"]["final_loss"]) and r["ft"]["final_loss_step"] == 3
+    assert math.isfinite(r["ft"]["final_val_loss"])
     p = r["eval"]["pooled"]
     assert p["episodes"] == 2 and 0 <= p["successes"] <= 2
     assert 0.0 <= p["ci_low"] <= p["rate"] <= p["ci_high"] <= 1.0

@@ -61,8 +61,9 @@ def parse_seeds(text: str) -> list[int]:
   return seeds
 
 
-def _read_losses(run_dir: Path) -> dict[int, float]:
-  """Training loss by step from ``metrics.jsonl`` lines ``{"step": int, "loss": float}``."""
+def _read_losses(run_dir: Path, key: str = "loss") -> dict[int, float]:
+  """Loss by step from ``metrics.jsonl`` lines ``{"step": int, key: float}`` (``loss``, or the
+  held-out ``val_loss`` that ``train.octo_ft --val-episodes`` logs)."""
   for name in ("metrics.jsonl", "train_log.jsonl", "log.jsonl"):
     p = run_dir / name
     if p.exists():
@@ -70,7 +71,7 @@ def _read_losses(run_dir: Path) -> dict[int, float]:
       for line in p.read_text().splitlines():
         try:
           d = json.loads(line)
-          out[int(d["step"])] = float(d["loss"])
+          out[int(d["step"])] = float(d[key])
         except (ValueError, KeyError, TypeError):
           continue
       return out
@@ -137,8 +138,10 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       raise SystemExit("--training-curve needs --checkpoint RUN_DIR")
     ckpts = list_checkpoints(cfg.policy, cfg.checkpoint)
     losses = _read_losses(Path(cfg.checkpoint))
+    val_losses = _read_losses(Path(cfg.checkpoint), "val_loss")
     for c in ckpts:
       c.setdefault("loss", _nearest_loss(losses, c["step"]))
+      c.setdefault("val_loss", _nearest_loss(val_losses, c["step"]))
   else:
     ckpts = [{"step": None, "checkpoint": cfg.checkpoint, "loss": None}]
 
@@ -177,7 +180,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
               f"{'—' if s.mean_steps is None else f'{s.mean_steps:.1f}'}  ({r.wall_s:.1f}s)", flush=True)
       pooled = pooled_stats([(r.success, r.steps, r.final_distance) for r in res])
       curve.append({"step": c["step"], "checkpoint": c["checkpoint"], "loss": c.get("loss"),
-                    "pooled": pooled.to_dict(), "per_seed": [r.summary() for r in res]})
+                    "val_loss": c.get("val_loss"), "pooled": pooled.to_dict(), "per_seed": [r.summary() for r in res]})
       results = res  # the last checkpoint's episodes feed the plots and the video
 
     name = cfg.name or policy.name

@@ -10,6 +10,8 @@ One experiment = one shared teacher and a list of VARIANTS. For each variant, in
 then one table (variant | demos | final train loss | success ± 95% Wilson CI | mean steps) in
 ``OUT/FINDINGS.md`` and ``OUT/findings.json``, a PNG of final train loss against success, and the
 table printed last. The loss sits next to success on purpose: loss is not an eval metric.
+``--val-episodes N`` collects N fresh teacher episodes once, gives them to every finetune as
+``--val-dataset``, and adds the held-out loss (demos no variant trains on) beside the train loss.
 
 A variant is a JSON object of overrides for the stages' own configs (flags of the same name):
 
@@ -49,7 +51,7 @@ STAGE_FILE = "findings_stage.json"  # the args a finished stage ran with (reuse 
 # Set by this tool for every variant, or top-level fields of FindingsConfig: not overridable.
 RESERVED = {
     "demos": {"teacher": "teacher", "out": "out", "overwrite": "fresh", "preset": None},
-    "ft": {"dataset": None, "out": "out", "preset": "ft_preset"},
+    "ft": {"dataset": None, "out": "out", "preset": "ft_preset", "val_dataset": "val_episodes"},
     "eval": {"policy": None, "checkpoint": None, "out": "out", "seeds": "seeds",
              "num_envs": "num_envs", "training_curve": None, "tables_from": None, "preset": None},
 }
@@ -57,6 +59,8 @@ RESERVED = {
 DEMOS_OPERATIONAL = {"num_workers", "progress", "fsync", "chunk_size", "contact_sheet"}
 TABLE_COLUMNS = ("variant", "demos (episodes, frames, mode)", "final train loss",
                  "success ± 95% CI", "mean steps")
+VAL_COLUMN = "held-out loss"  # after the train loss, when the finetunes logged val_loss
+VAL_SEED_OFFSET = 7919  # the held-out demos' seed is demo_seed + this: targets no variant trains on
 
 Overrides = tyro.conf.Suppress[dict[str, Any]]
 
@@ -78,6 +82,9 @@ class FindingsConfig:
   num_render_workers: int | None = None  # render processes for demos and eval; None: one per core
   num_episodes: int = 300  # demo episodes (a variant's demos.num_episodes wins)
   deterministic_demos: bool = False  # teacher mean actions instead of samples
+  # >0: collect this many fresh teacher episodes once (seed demo_seed + 7919, stochastic) and pass
+  # them to every finetune as --val-dataset: the table gains the held-out loss beside the train loss
+  val_episodes: int = 0
   demo_seed: int = 0  # train.collect_demos --seed
   demo_steps: int | None = None  # demo episode cap; None: the env's MAX_STEPS
   title: str = ""  # heading of FINDINGS.md
@@ -258,9 +265,23 @@ def demos_args(cfg: FindingsConfig, demos: Mapping[str, Any], out: Path) -> list
       demos, _stage_config("demos"), "demos")
 
 
-def ft_args(cfg: FindingsConfig, variant: Mapping[str, Any], dataset: Path, out: Path) -> list[str]:
+def val_demos(cfg: FindingsConfig, out: Path) -> dict[str, Any] | None:
+  """The shared held-out dataset (``--val-episodes``): its settings, dir and collect args."""
+  if cfg.val_episodes <= 0:
+    return None
+  demos = {**demos_overrides(cfg, {"demos": {}}), "num_episodes": cfg.val_episodes,
+           "seed": cfg.demo_seed + VAL_SEED_OFFSET, "deterministic": False}
+  _, name = demos_key(cfg, demos)
+  path = out / "demos" / f"val_{name}"
+  return {"demos": demos, "dir": path, "args": demos_args(cfg, demos, path)}
+
+
+def ft_args(cfg: FindingsConfig, variant: Mapping[str, Any], dataset: Path, out: Path,
+            val_dataset: Path | None = None) -> list[str]:
   merged = {"model": cfg.model, "num_steps": cfg.ft_steps, "batch_size": cfg.batch_size,
             "seed": cfg.seed, "num_envs": 0, **cfg.ft, **variant["ft"]}
+  if val_dataset is not None:
+    merged["val_dataset"] = str(val_dataset)
   return ["--preset", cfg.ft_preset, "--dataset", str(dataset), "--out", str(out)] + to_flags(
       merged, _stage_config("ft"), "ft")
 
@@ -289,10 +310,15 @@ def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
   parse_seeds(cfg.seeds)
   if cfg.num_envs < 1:
     raise ConfigError(f"--num-envs must be >= 1 (got {cfg.num_envs})")
+  if cfg.val_episodes < 0:
+    raise ConfigError(f"--val-episodes must be >= 0 (got {cfg.val_episodes})")
   teacher = Path(teacher_dir(cfg))
   if not teacher.exists():
     raise ConfigError(f"--teacher {teacher}: no such directory (train.sac_brax writes one)")
   out = Path(cfg.out)
+  val = val_demos(cfg, out)
+  if val is not None:
+    _parse("demos", val["args"], f"{where}: --val-episodes {cfg.val_episodes}: demos")
   steps = []
   for v in variants:
     demos = demos_overrides(cfg, v)
@@ -301,7 +327,9 @@ def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
     vdir = out / v["slug"]
     step = {"variant": v, "demos_key": key, "demos_dir": data_dir,
             "demos_args": demos_args(cfg, demos, data_dir), "demos": demos,
-            "ft_dir": vdir / "ft", "ft_args": ft_args(cfg, v, data_dir, vdir / "ft"),
+            "ft_dir": vdir / "ft",
+            "ft_args": ft_args(cfg, v, data_dir, vdir / "ft", val and val["dir"]),
+            "val": val,
             "eval_dir": vdir / "eval",
             "eval_args": eval_args(cfg, v, vdir / "ft" / "export", vdir / "eval")}
     # a dry parse: bad values fail now, not after hours of an earlier variant
@@ -358,15 +386,15 @@ def _banner(text: str) -> float:
   return time.perf_counter()
 
 
-def final_loss(run_dir: Path) -> tuple[float | None, int | None]:
-  """The last finite ``loss`` (and its step) logged in ``run_dir/metrics.jsonl``."""
+def final_loss(run_dir: Path, key: str = "loss") -> tuple[float | None, int | None]:
+  """The last finite ``key`` (and its step) logged in ``run_dir/metrics.jsonl``."""
   p = run_dir / "metrics.jsonl"
   loss, step = None, None
   if p.exists():
     for line in p.read_text().splitlines():
       try:
         row = json.loads(line)
-        value = float(row["loss"])
+        value = float(row[key])
       except (ValueError, KeyError, TypeError):
         continue
       if math.isfinite(value):
@@ -401,6 +429,17 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
   from train import eval as eval_cli
 
   made: dict[str, str] = {}  # demos key -> the variant that made or first found it
+  val = steps[0]["val"]
+  val_info = None
+  if val is not None:
+    if (val["dir"] / "meta.json").exists():
+      print(f"[findings] held-out demos reused: {val['dir']}", flush=True)
+    else:
+      t0 = _banner(f"held-out demos for val_loss ({cfg.val_episodes} stochastic episodes, seed "
+                   f"{val['demos']['seed']}: targets no variant trains on)")
+      collect_demos.main(val["args"])
+      print(f"[findings] held-out demos took {time.perf_counter() - t0:.0f}s", flush=True)
+    val_info = {**dataset_facts(val["dir"]), "dir": str(val["dir"]), "settings": val["demos"]}
   rows = []
   for i, st in enumerate(steps):
     v = st["variant"]
@@ -433,6 +472,7 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
       _mark_done(ft_dir, st["ft_args"])
       timings["ft_s"] = time.perf_counter() - t0
     loss, loss_step = final_loss(ft_dir)
+    val_loss, _ = final_loss(ft_dir, "val_loss")
 
     # closed-loop eval on the shared seeds
     if _stage_done(eval_dir, st["eval_args"], "summary.json"):
@@ -448,13 +488,13 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
             s: v[s] for s in STAGES},
         "demos": {**facts, "dir": str(data_dir), "reused": reused, "settings": st["demos"]},
         "ft": {"dir": str(ft_dir), "final_loss": loss, "final_loss_step": loss_step,
-               "args": st["ft_args"]},
+               "final_val_loss": val_loss, "args": st["ft_args"]},
         "eval": {"dir": str(eval_dir), "pooled": summary["pooled"], "per_seed": summary["per_seed"],
                  "seeds": summary["seeds"], "num_envs": summary["num_envs"],
                  "args": st["eval_args"]},
         "timings_s": timings})
 
-  return report(cfg, rows, out, argv, time.perf_counter() - t_all)
+  return report(cfg, rows, out, argv, time.perf_counter() - t_all, val_info)
 
 
 # ------------------------------------------------------------------ report
@@ -464,18 +504,35 @@ def fmt_demos(d: Mapping[str, Any]) -> str:
   return f"{d['episodes']} ep, {d['frames']:,} frames, {d['mode']}"
 
 
-def fmt_row(row: Mapping[str, Any]) -> list[str]:
+def has_val(rows: Sequence[Mapping[str, Any]]) -> bool:
+  return any(r["ft"].get("final_val_loss") is not None for r in rows)
+
+
+def table_columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+  cols = list(TABLE_COLUMNS)
+  if has_val(rows):
+    cols.insert(cols.index("final train loss") + 1, VAL_COLUMN)
+  return cols
+
+
+def _fmt_loss(x: float | None) -> str:
+  return "—" if x is None else f"{x:.4f}"
+
+
+def fmt_row(row: Mapping[str, Any], with_val: bool = False) -> list[str]:
   from mjx_octo.evaluation.tables import fmt_success
   p = row["eval"]["pooled"]
-  loss = row["ft"]["final_loss"]
-  return [row["variant"], fmt_demos(row["demos"]), "—" if loss is None else f"{loss:.4f}",
-          f"{fmt_success(p)} ({p['successes']}/{p['episodes']})",
-          "—" if p.get("mean_steps") is None else f"{p['mean_steps']:.1f}"]
+  cells = [row["variant"], fmt_demos(row["demos"]), _fmt_loss(row["ft"]["final_loss"])]
+  if with_val:
+    cells.append(_fmt_loss(row["ft"].get("final_val_loss")))
+  return cells + [f"{fmt_success(p)} ({p['successes']}/{p['episodes']})",
+                  "—" if p.get("mean_steps") is None else f"{p['mean_steps']:.1f}"]
 
 
 def findings_table(rows: Sequence[Mapping[str, Any]]) -> str:
   from mjx_octo.evaluation.tables import markdown_table
-  return markdown_table(TABLE_COLUMNS, [fmt_row(r) for r in rows])
+  with_val = has_val(rows)
+  return markdown_table(table_columns(rows), [fmt_row(r, with_val) for r in rows])
 
 
 def loss_vs_success_plot(rows: Sequence[Mapping[str, Any]], path: Path, title: str) -> Path | None:
@@ -484,23 +541,28 @@ def loss_vs_success_plot(rows: Sequence[Mapping[str, Any]], path: Path, title: s
   matplotlib.use("Agg")
   from matplotlib.figure import Figure
 
-  pts = [(r["ft"]["final_loss"], r["eval"]["pooled"], r["variant"]) for r in rows
-         if r["ft"]["final_loss"] is not None]
-  if not pts:
+  panels = [("final_loss", "final train loss (last metrics.jsonl row)")]
+  if has_val(rows):
+    panels.append(("final_val_loss", "held-out loss (fixed windows of unseen demos)"))
+  if not any(r["ft"].get(panels[0][0]) is not None for r in rows):
     return None
-  fig = Figure(figsize=(6.0, 4.2), dpi=110, layout="constrained")
-  ax = fig.add_subplot(1, 1, 1)
-  for loss, p, name in pts:
-    y = 100 * p["rate"]
-    err = [[y - 100 * p["ci_low"]], [100 * p["ci_high"] - y]]
-    ax.errorbar([loss], [y], yerr=err, fmt="o", capsize=4, label=name)
-    ax.annotate(name, (loss, y), textcoords="offset points", xytext=(6, 6), fontsize=8)
-  ax.set_xlabel("final train loss (last metrics.jsonl row)")
-  ax.set_ylabel("closed-loop success, % (95% Wilson CI)")
-  ax.set_ylim(-5, 105)
-  ax.margins(x=0.3)  # room for the labels
-  ax.grid(alpha=0.3)
-  ax.set_title(title or "train loss vs success", fontsize=10)
+  fig = Figure(figsize=(6.0 * len(panels), 4.2), dpi=110, layout="constrained")
+  for i, (key, label) in enumerate(panels):
+    ax = fig.add_subplot(1, len(panels), i + 1)
+    for r in rows:
+      loss, p, name = r["ft"].get(key), r["eval"]["pooled"], r["variant"]
+      if loss is None:
+        continue
+      y = 100 * p["rate"]
+      err = [[y - 100 * p["ci_low"]], [100 * p["ci_high"] - y]]
+      ax.errorbar([loss], [y], yerr=err, fmt="o", capsize=4, label=name)
+      ax.annotate(name, (loss, y), textcoords="offset points", xytext=(6, 6), fontsize=8)
+    ax.set_xlabel(label)
+    ax.set_ylabel("closed-loop success, % (95% Wilson CI)")
+    ax.set_ylim(-5, 105)
+    ax.margins(x=0.3)  # room for the labels
+    ax.grid(alpha=0.3)
+  fig.suptitle(title or "loss vs success", fontsize=10)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
   fig.savefig(tmp, format="png")
@@ -508,26 +570,36 @@ def loss_vs_success_plot(rows: Sequence[Mapping[str, Any]], path: Path, title: s
   return path
 
 
-def loss_note(rows: Sequence[Mapping[str, Any]]) -> str:
-  """One line comparing the lowest-loss variant with the most successful one."""
-  have = [r for r in rows if r["ft"]["final_loss"] is not None]
+def loss_note(rows: Sequence[Mapping[str, Any]], key: str = "final_loss",
+              label: str = "final train loss") -> str:
+  """One line comparing the lowest-loss variant (by ``key``) with the most successful one."""
+  have = [r for r in rows if r["ft"].get(key) is not None]
   if len(have) < 2:
     return ""
-  low = min(have, key=lambda r: r["ft"]["final_loss"])
+  low = min(have, key=lambda r: r["ft"][key])
   top = max(r["eval"]["pooled"]["rate"] for r in have)
   tied = [r for r in have if r["eval"]["pooled"]["rate"] == top]
+  noun = label.split()[-2] if label.endswith(" loss") else label  # "train" / "held-out"
   if len(tied) > 1:
-    return (f"{len(tied)} variants tie on success ({100 * top:.1f}%) while their final train "
-            f"losses differ (lowest: {low['variant']!r}, {low['ft']['final_loss']:.4f}): the loss "
-            "does not tell them apart any better than the eval does.")
+    return (f"{len(tied)} variants tie on success ({100 * top:.1f}%) while their {label}es "
+            f"differ (lowest: {low['variant']!r}, {low['ft'][key]:.4f}): the {noun} loss does "
+            "not tell them apart any better than the eval does.")
   best = tied[0]
   if low is best:
-    return (f"Lowest final train loss and highest success: {low['variant']!r} (here the two agree; "
+    return (f"Lowest {label} and highest success: {low['variant']!r} (here the two agree; "
             "the loss is still no eval metric, read the success column).")
-  return (f"Lowest final train loss: {low['variant']!r} ({low['ft']['final_loss']:.4f}, success "
+  return (f"Lowest {label}: {low['variant']!r} ({low['ft'][key]:.4f}, success "
           f"{100 * low['eval']['pooled']['rate']:.1f}%); highest success: {best['variant']!r} "
-          f"({100 * best['eval']['pooled']['rate']:.1f}%, loss {best['ft']['final_loss']:.4f}): "
-          "the train loss does not rank the policies.")
+          f"({100 * best['eval']['pooled']['rate']:.1f}%, loss {best['ft'][key]:.4f}): "
+          f"the {noun} loss does not rank the policies.")
+
+
+def loss_notes(rows: Sequence[Mapping[str, Any]]) -> str:
+  """The train-loss line, then the held-out-loss line when the finetunes logged one."""
+  notes = [loss_note(rows)]
+  if has_val(rows):
+    notes.append(loss_note(rows, "final_val_loss", "held-out loss"))
+  return " ".join(n for n in notes if n)
 
 
 def _device() -> dict[str, Any]:
@@ -538,18 +610,23 @@ def _device() -> dict[str, Any]:
 
 
 def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
-           argv: Sequence[str] | None, wall_s: float) -> dict[str, Any]:
+           argv: Sequence[str] | None, wall_s: float,
+           val: Mapping[str, Any] | None = None) -> dict[str, Any]:
   table = findings_table(rows)
   png = loss_vs_success_plot(rows, out / "loss_vs_success.png", cfg.title)
   argv = list(argv if argv is not None else sys.argv[1:])
   command = "python -m train.findings " + shlex.join(argv)
-  note = loss_note(rows)
+  note = loss_notes(rows)
   eps = rows[0]["eval"]
   scale = (f"{len(eps['seeds'])} seed(s) ({', '.join(map(str, eps['seeds']))}) x {eps['num_envs']} "
            f"episodes per variant, identical episodes for every variant; success pooled over seeds "
            f"with a 95% Wilson CI; mean steps over successes; final train loss = the last "
            f"`loss` in the finetune run's metrics.jsonl ({cfg.model}, {cfg.ft_preset}, "
            f"{cfg.ft_steps} steps, batch {cfg.batch_size}).")
+  if val is not None and has_val(rows):
+    scale += (f" Held-out loss = the last `val_loss`: the Octo loss on fixed windows of "
+              f"{val['episodes']} fresh teacher episodes ({val['frames']:,} frames, seed "
+              f"{val['settings']['seed']}) that no variant trains on.")
   device = _device()
   date = _now()
   md = [f"# {cfg.title or 'Finding: ' + (cfg.preset or 'variants')}", ""]
@@ -559,13 +636,14 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   if note:
     md += [note, ""]
   if png is not None:
-    md += [f"![final train loss vs success]({png.name})", ""]
+    md += [f"![loss vs success]({png.name})", ""]
   md += ["```bash", command, "```", "",
          f"Device: {device['platform']} {device['device_kind']} x{device['count']} "
          f"(JAX {device['jax']}); date {date}; wall {wall_s / 60:.1f} min.", ""]
   (out / "FINDINGS.md").write_text("\n".join(md))
   doc = {"title": cfg.title, "expectation": cfg.expectation, "preset": cfg.preset,
-         "command": command, "table": table, "columns": list(TABLE_COLUMNS), "rows": rows,
+         "command": command, "table": table, "columns": table_columns(rows), "rows": rows,
+         "val_demos": val,
          "loss_note": note, "plot": png.name if png else None, "config": to_dict(cfg),
          "teacher": teacher_dir(cfg), "device": device, "date": date, "wall_s": wall_s}
   write_json(out / "findings.json", doc)

@@ -4,6 +4,7 @@
   python -m train.octo_ft --pretrained ~/octo-small-1.5 --num-envs 256  # backbone in, head swapped
   python -m train.octo_ft --preset ft_octo_recipe --model octo_base     # Octo's optimiser recipe
   python -m train.octo_ft --preset ft_cpu --dataset runs/demos_cpu     # tiny, on CPU
+  python -m train.octo_ft --val-episodes 30 ...   # + val_loss on 30 demos it never trains on
 
 Everything is checked before training: the dataset against the model (action dim,
 cameras and their shapes), a ``--pretrained`` checkpoint's cameras, and a checkpoint
@@ -14,8 +15,9 @@ in the train step, and the eval policy resizes rendered frames the same way.
 
 Outputs (``--out``): ``config.json`` (this run), ``model/`` (model config, example
 batch, action statistics), ``checkpoints/<step>`` (orbax train states),
-``metrics.jsonl``, ``tb/`` (TensorBoard: loss, lr, grad_norm, steps_per_s,
-eval_success), ``eval/step_<n>.json`` (closed-loop results with every episode),
+``metrics.jsonl``, ``tb/`` (TensorBoard: loss, lr, grad_norm, steps_per_s, val_loss
+with ``--val-episodes``/``--val-dataset``, eval_success), ``eval/step_<n>.json``
+(closed-loop results with every episode),
 ``export/`` (the final model in the octo layout, loadable by ``OctoModel.load_pretrained``
 and ``train.eval --policy octo``), ``episodes.mp4`` and ``results.json``.
 """
@@ -30,7 +32,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +46,9 @@ from mjx_octo.finetune.config import FinetuneConfig
 from mjx_octo.finetune.optim import count_params, make_optimizer, merge_frozen, split_frozen
 from mjx_octo.finetune.resize import ResizeError, check_resizable, describe, image_sizes_of
 from mjx_octo.finetune.state import TrainState, create_state, step_keys
-from mjx_octo.finetune.step import compute_dtype, jit_step, make_train_step, scan_steps
+from mjx_octo.finetune.step import (compute_dtype, jit_step, make_train_step, octo_loss,
+                                    scan_steps)
+from mjx_octo.finetune.validation import ValSplitError, hold_out, make_val_loss, make_val_set
 
 log = logging.getLogger("octo_ft")
 ENV_ACTION_DIM = 7
@@ -151,6 +155,33 @@ def check_dataset(arrays: data_lib.DemoArrays, cfg: FinetuneConfig, where: str) 
   for k, shape in arrays.image_shapes().items():
     if len(shape) != 3 or shape[-1] != 3:
       raise InputMismatch(f"{where}: {k} frames are {shape}, expected (H, W, 3)")
+
+
+def split_validation(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, where: str
+                     ) -> tuple[data_lib.DemoArrays, data_lib.DemoArrays | None, str]:
+  """(train arrays, val arrays or None, where the val demos come from)."""
+  if cfg.val_episodes:
+    try:
+      train, val = hold_out(arrays, cfg.val_episodes, where)
+    except ValSplitError as e:
+      raise InputMismatch(str(e)) from None
+    return train, val, f"{where} (its last {cfg.val_episodes} episodes, held out of training)"
+  if not cfg.val_dataset:
+    return arrays, None, ""
+  from mjx_octo.dataset import load_dataset
+  vds = load_dataset(cfg.val_dataset, verify="fast")
+  vwhere = f"--val-dataset {vds.path}"
+  try:
+    val = data_lib.from_dataset(vds, cfg.cameras)
+  except ValueError as e:
+    raise InputMismatch(f"{vwhere}: {e}") from None
+  if val.action_dim != arrays.action_dim:
+    raise InputMismatch(f"{vwhere}: actions are {val.action_dim}-dim, --dataset {where}'s are "
+                        f"{arrays.action_dim}-dim")
+  if val.image_shapes() != arrays.image_shapes():
+    raise InputMismatch(f"{vwhere}: frames {val.image_shapes()} differ from --dataset {where}'s "
+                        f"{arrays.image_shapes()}; render both the same way")
+  return arrays, val, str(vds.path)
 
 
 def check_pretrained_cameras(pre_batch: Mapping[str, Any], arrays: data_lib.DemoArrays,
@@ -260,7 +291,7 @@ def run_meta(cfg: FinetuneConfig, arrays: data_lib.DemoArrays,
           "dataset_image_shapes": {k: list(v) for k, v in data_shapes.items()},
           "model": cfg.pretrained or cfg.model, "seed": cfg.seed, "batch_size": cfg.batch_size,
           "num_frames": arrays.num_frames, "dataset": str(cfg.dataset),
-          "optim": dataclasses.asdict(cfg.optim)}
+          "train_episodes": len(arrays.episode_starts), "optim": dataclasses.asdict(cfg.optim)}
 
 
 # ------------------------------------------------------------------ eval
@@ -391,6 +422,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   except ValueError as e:
     raise InputMismatch(str(e)) from e
   check_dataset(arrays, cfg, str(ds.path))
+  arrays, val_arrays, val_source = split_validation(cfg, arrays, str(ds.path))
   meta = run_meta(cfg, arrays, model_input_shapes(cfg))
   meta["render"] = fmt.render_settings(ds.meta)  # a resume on re-rendered data gets a note
   ck = ckpt_lib.Checkpointer(out / "checkpoints", keep=cfg.keep)
@@ -441,7 +473,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   want = cfg.data_on_device
   fits, why = data_lib.images_fit_on_device(arrays.image_bytes(), cfg.device_memory_fraction)
   on_device = want == "yes" or (want == "auto" and fits)
-  log.info("data: %d frames, %d episodes; %s -> %s", arrays.num_frames,
+  log.info("data: %d frames, %d train episodes; %s -> %s", arrays.num_frames,
            len(arrays.episode_starts), why,
            "images on device" if on_device else "host prefetch")
   data = data_lib.place_data(arrays, mean, std, rep, on_device)
@@ -457,6 +489,20 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   single = jit_step(train_step, mesh)
   k = cfg.steps_per_call
   multi = jit_step(scan_steps(train_step, k), mesh) if k > 1 else None
+  validate, val_info = None, None
+  if val_arrays is not None:
+    val_set = make_val_set(val_arrays, mean, std, num_windows=cfg.val_windows,
+                           batch_size=cfg.batch_size, window=cfg.window,
+                           horizon=cfg.action_horizon, mesh=mesh, source=val_source)
+    val_fn = make_val_loss(model.module, octo_loss, mesh, cfg.batch_size,
+                           image_sizes_of(model.example_batch))
+    val_info = {"source": val_set.source, "episodes": val_set.num_episodes,
+                "frames": val_set.num_frames, "windows": val_set.num_windows}
+    log.info("val_loss: %d fixed windows from %d episodes (%d frames) of %s", val_set.num_windows,
+             val_set.num_episodes, val_set.num_frames, val_set.source)
+
+    def validate(st: TrainState) -> float:
+      return float(jax.device_get(val_fn(st.params, frozen, val_set.batch, tasks, cfg.seed)))
   prefetch = None
   if not on_device:
     sample = jax.jit(lambda rng, s: data_lib.sample_window_index(
@@ -487,9 +533,11 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                             "compute_dtype": jnp.dtype(dtype).name,
                             "data": "device" if on_device else "host-prefetch",
                             "device": jax.devices()[0].device_kind}
+  if val_info is not None:
+    result["val"] = val_info
   try:
     state, train_info = train_loop(cfg, state, frozen, single, multi, data, tasks, prefetch, ck,
-                                   meta, start, tb, out, evaluator, is_main)
+                                   meta, start, tb, out, evaluator, is_main, validate)
     result.update(train_info)
     step = int(jax.device_get(state.step))
     if result["status"] in ("done", "time_limit"):
@@ -550,7 +598,9 @@ def saveable(state: TrainState) -> TrainState:
 
 def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, multi, data, tasks,
                prefetch, ck: ckpt_lib.Checkpointer, meta: dict, start: int, tb, out: Path,
-               evaluator, is_main: bool) -> tuple[TrainState, dict[str, Any]]:
+               evaluator, is_main: bool,
+               validate: Callable[[TrainState], float] | None = None
+               ) -> tuple[TrainState, dict[str, Any]]:
   from tqdm.auto import tqdm
 
   k = cfg.steps_per_call
@@ -562,7 +612,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
       prefetch.schedule(*c)
   pending: list[tuple[int, int, Any]] = []  # dispatched, not yet checked
   acc = {"loss": 0.0, "grad_norm": 0.0, "n": 0}
-  last = {"loss": None, "lr": None, "grad_norm": None}
+  last = {"loss": None, "lr": None, "grad_norm": None, "val_loss": None}
   metrics_f = open(out / "metrics.jsonl", "a") if is_main else None
   t_log, steps_log, paused = time.perf_counter(), 0, 0.0
   train_s, t_train0 = 0.0, time.perf_counter()  # train_s: minus the evals' time, until the end
@@ -623,12 +673,20 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
           row = {"step": step, "loss": acc["loss"] / max(acc["n"], 1),
                  "grad_norm": acc["grad_norm"] / max(acc["n"], 1), "lr": last["lr"],
                  "steps_per_s": sps}
+          if validate is not None:  # like evals, its time is not training time
+            t0 = time.perf_counter()
+            row["val_loss"] = last["val_loss"] = validate(state)
+            dt = time.perf_counter() - t0
+            paused += dt
+            train_s -= dt
           if is_main:
-            for key in ("loss", "lr", "grad_norm", "steps_per_s"):
-              tb.add_scalar(key, row[key], step)
+            for key in ("loss", "lr", "grad_norm", "steps_per_s", "val_loss"):
+              if key in row:
+                tb.add_scalar(key, row[key], step)
             metrics_f.write(json.dumps(row) + "\n")
             metrics_f.flush()
-          bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}")
+          bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}", **(
+              {"val_loss": f"{row['val_loss']:.4f}"} if "val_loss" in row else {}))
           acc.update(loss=0.0, grad_norm=0.0, n=0)
           t_log, steps_log, paused = now, 0, 0.0
         if step % cfg.checkpoint_every == 0 or stopping:
@@ -667,6 +725,8 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
   done_steps = int(jax.device_get(state.step)) - start
   info = {"status": status, "steps": int(jax.device_get(state.step)), "final_loss": last["loss"],
           "train_s": train_s, "steps_per_s_overall": done_steps / max(train_s, 1e-9)}
+  if validate is not None:
+    info["final_val_loss"] = last["val_loss"]
   return state, info
 
 

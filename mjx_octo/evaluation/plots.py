@@ -73,7 +73,7 @@ def distance_scatter(start: np.ndarray, final: np.ndarray, success: np.ndarray,
 
 def success_curve(points: Sequence[Mapping], path: str | os.PathLike,
                   title: str = "Success vs training step") -> Path:
-  """Success (with Wilson 95% bars) per checkpoint; training loss on a twin axis if given."""
+  """Success (with Wilson 95% bars) per checkpoint; train (and held-out) loss on a twin axis."""
   pts = sorted(points, key=lambda p: p["step"])
   steps = np.array([p["step"] for p in pts], float)
   rate = np.array([p["pooled"]["rate"] for p in pts]) * 100
@@ -85,11 +85,15 @@ def success_curve(points: Sequence[Mapping], path: str | os.PathLike,
   ax.set_ylim(-2, 102)
   ax.set_xlabel("training step")
   ax.set_ylabel("success (%)", color="tab:blue")
-  losses = [(p["step"], p["loss"]) for p in pts if p.get("loss") is not None]
-  if losses:
+  curves = [(key, label, color) for key, label, color in (
+      ("loss", "train loss", "tab:orange"), ("val_loss", "held-out loss", "tab:green"))
+      if any(p.get(key) is not None for p in pts)]
+  if curves:
     ax2 = ax.twinx()
-    ls, lv = zip(*losses)
-    ax2.plot(ls, lv, color="tab:orange", marker=".", label="train loss")
-    ax2.set_ylabel("train loss", color="tab:orange")
+    for key, label, color in curves:
+      ls, lv = zip(*[(p["step"], p[key]) for p in pts if p.get(key) is not None])
+      ax2.plot(ls, lv, color=color, marker=".", label=label)
+    ax2.set_ylabel(" / ".join(label for _, label, _ in curves))
+    ax2.legend(loc="upper right", fontsize=8)
   ax.set_title(title)
   return _save(fig, path)

@@ -72,11 +72,17 @@ def per_seed_table(policy: str, per_seed: Sequence[Mapping[str, Any]],
 
 
 def curve_table(points: Sequence[Mapping[str, Any]]) -> str:
-  """Success against training step: ``{"step", "pooled", "loss"?}`` per checkpoint."""
+  """Success against training step: ``{"step", "pooled", "loss"?, "val_loss"?}`` per
+  checkpoint; the held-out loss column only when some point has one."""
+  with_val = any(p.get("val_loss") is not None for p in points)
+
+  def fmt(x):
+    return "—" if x is None else f"{x:.4g}"
+
   rows = []
   for p in points:
-    loss = p.get("loss")
     rows.append([p["step"], fmt_success(p["pooled"]),
-                 f"{p['pooled']['successes']}/{p['pooled']['episodes']}",
-                 "—" if loss is None else f"{loss:.4g}"])
-  return markdown_table(("checkpoint step", "success ± 95% CI", "episodes", "train loss"), rows)
+                 f"{p['pooled']['successes']}/{p['pooled']['episodes']}", fmt(p.get("loss"))]
+                + ([fmt(p.get("val_loss"))] if with_val else []))
+  cols = ("checkpoint step", "success ± 95% CI", "episodes", "train loss")
+  return markdown_table(cols + (("held-out loss",) if with_val else ()), rows)

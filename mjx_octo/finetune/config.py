@@ -82,6 +82,10 @@ class FinetuneConfig:
   data_on_device: Literal["auto", "yes", "no"] = "auto"  # "no" = host prefetch, same batches
   device_memory_fraction: float = 0.5  # "auto": put the dataset on device if it fits in this share
   prefetch: int = 4  # host-prefetch queue depth (batches)
+  # --- held-out loss (mjx_octo.finetune.validation): demos the run never trains on
+  val_episodes: int = 0  # hold the dataset's last N episodes out of training for val_loss; 0 = off
+  val_dataset: str | None = None  # or: a separate dataset (same cameras) for val_loss
+  val_windows: int = 256  # fixed windows val_loss averages over (fewer if fewer val frames)
   # --- outputs
   out: str = "runs/octo_ft"  # run dir: checkpoints, logs, eval results, export
   resume: bool = True  # continue from the newest checkpoint in out/checkpoints if there is one
@@ -118,6 +122,11 @@ class FinetuneConfig:
         (self.log_every >= 1, f"--log-every must be >= 1 (got {self.log_every})"),
         (self.eval_every >= 0, f"--eval-every must be >= 0 (got {self.eval_every})"),
         (self.num_envs >= 0, f"--num-envs must be >= 0 (got {self.num_envs})"),
+        (self.val_episodes >= 0, f"--val-episodes must be >= 0 (got {self.val_episodes})"),
+        (self.val_windows >= 1, f"--val-windows must be >= 1 (got {self.val_windows})"),
+        (not (self.val_episodes and self.val_dataset),
+         f"--val-episodes {self.val_episodes} and --val-dataset {self.val_dataset}: give one "
+         "(held-out episodes of --dataset, or a separate dataset), not both"),
         (self.time_limit_s >= 0, f"--time-limit-s must be >= 0 (got {self.time_limit_s})"),
         (1 <= self.actions_per_chunk <= self.action_horizon,
          f"--actions-per-chunk must be in [1, --action-horizon={self.action_horizon}] "

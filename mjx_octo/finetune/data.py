@@ -130,7 +130,11 @@ def sample_window_index(key: jax.Array, index: FrameIndex, batch_size: int, wind
                         horizon: int) -> WindowIndex:
   """Draw ``batch_size`` windows; a pure function of ``key`` (the same on any device count)."""
   j = jax.random.randint(key, (batch_size,), 0, index.frames.shape[0])
-  t = index.frames[j]  # current frames (B,)
+  return window_index_at(index, index.frames[j], window, horizon)
+
+
+def window_index_at(index: FrameIndex, t: jax.Array, window: int, horizon: int) -> WindowIndex:
+  """The windows whose current frames are ``t`` (B,): the sampler's, and the fixed val set's."""
   start, end = index.start[t], index.end[t]
   raw = t[:, None] + jnp.arange(1 - window, 1)[None]  # (B, W): t-W+1 .. t
   tpm = raw >= start[:, None]
