@@ -30,16 +30,15 @@ def octo_reference() -> Path:
   return ref
 
 
+
 @pytest.fixture(autouse=True, scope="module")
-def _module_local_compile_cache():
-  """A persistent XLA cache that a finetune test turns on stays on for the whole process
-  (jax checks it once); end it with the module. Otherwise later modules (the SAC teacher's
-  large brax programs) write their CPU executables to it too, and one such write crashed the
-  suite once (a segfault in ``put_executable_and_time``)."""
-  import jax
-  before = jax.config.jax_compilation_cache_dir
+def _release_compiled_programs():
+  """Drop every module's compiled XLA programs when it ends. The whole suite runs in one
+  process, and three full runs crashed inside XLA's CPU compiler late in the suite (a segfault
+  or abort compiling even a trivial broadcast), after some thousands of compiles had piled up."""
   yield
-  if jax.config.jax_compilation_cache_dir != before:
-    from jax._src import compilation_cache
-    jax.config.update("jax_compilation_cache_dir", before)
-    compilation_cache.reset_cache()
+  import gc
+
+  import jax
+  jax.clear_caches()
+  gc.collect()

@@ -1,5 +1,6 @@
 """Data parallelism: a 2-device CPU mesh (XLA_FLAGS=--xla_force_host_platform_device_count=2, in a
-subprocess) gives the same losses and params as 1 device; an indivisible batch is a clear error."""
+subprocess) gives the same losses (train and held-out) and params as 1 device; an indivisible batch is
+a clear error."""
 
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ print("RESULT:", json.dumps({"devices": res["devices"], "status": res["status"]}
 def test_two_devices_match_one(tmp_path, tmp_path_factory):
   write_tiny_dataset(tmp_path / "data")
   micro_model_preset(tmp_path / "micro.json")
-  common = {"num-steps": 3, "batch-size": 4, "checkpoint-every": 3,
+  common = {"num-steps": 3, "batch-size": 4, "checkpoint-every": 3, "val-episodes": 1,
             "compile-cache": tmp_path_factory.getbasetemp() / "ft_xla"}
   from train import octo_ft
   one = octo_ft.main(micro_run_args(tmp_path, out=tmp_path / "one", **common))
@@ -59,6 +60,9 @@ def test_two_devices_match_one(tmp_path, tmp_path_factory):
   l2 = [r["loss"] for r in rows(tmp_path / "two")]
   assert len(l1) == len(l2) == 3
   np.testing.assert_allclose(l2, l1, rtol=1e-4, atol=1e-5)
+  v1 = [r["val_loss"] for r in rows(tmp_path / "one")]  # the held-out loss, sharded over 2
+  v2 = [r["val_loss"] for r in rows(tmp_path / "two")]
+  np.testing.assert_allclose(v2, v1, rtol=1e-4, atol=1e-5)
   g1 = [r["grad_norm"] for r in rows(tmp_path / "one")]
   g2 = [r["grad_norm"] for r in rows(tmp_path / "two")]
   np.testing.assert_allclose(g2, g1, rtol=1e-4, atol=1e-5)

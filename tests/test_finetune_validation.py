@@ -83,12 +83,29 @@ def rows(run_dir):
   return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_val_loss_depends_on_the_params_alone(work):
+def test_val_loss_depends_on_the_params_alone(work, monkeypatch):
   """With lr 0 the params never move: the train loss still varies (new batches, noise,
-  augmentation, dropout) while every val_loss row is the same number."""
+  augmentation, dropout) while every val_loss row is the same number. A slow val pass does
+  not count as training time."""
+  import time
+
   from train import octo_ft
+  real = octo_ft.make_val_loss
+
+  def slow_val_loss(*a, **k):
+    fn = real(*a, **k)
+
+    def slow(*x):
+      out = fn(*x)
+      time.sleep(2.0)
+      return out
+    return slow
+
+  monkeypatch.setattr(octo_ft, "make_val_loss", slow_val_loss)
   res = octo_ft.main(args(work, "frozen", **{"val-episodes": 2, "optim.lr": 0, "num-steps": 3}))
+  monkeypatch.undo()
   got = rows(work / "frozen")
+  assert got[2]["steps_per_s"] > 1.5  # one compiled step, not one step + a 2 s val pass
   val = [r["val_loss"] for r in got]
   assert len(val) == 3 and np.isfinite(val).all()
   assert max(val) - min(val) <= 1e-6 * abs(val[0])
@@ -110,7 +127,9 @@ def test_bad_val_input_fails_before_training(work):
     octo_ft.main(args(work, "bad2", **{"val-episodes": 2, "val-dataset": work / "other"}))
   with pytest.raises(SystemExit, match=r"--val-dataset .*small: frames .* differ from --dataset"):
     octo_ft.main(args(work, "bad3", **{"val-dataset": work / "small"}))
-  with pytest.raises(SystemExit, match="nowhere"):
+  with pytest.raises(SystemExit, match="--val-dataset: .*nowhere"):
     octo_ft.main(args(work, "bad4", **{"val-dataset": work / "nowhere"}))
-  for d in ("bad1", "bad2", "bad3", "bad4"):
+  with pytest.raises(SystemExit, match="is --dataset itself.*--val-episodes"):
+    octo_ft.main(args(work, "bad5", **{"val-dataset": work / "data"}))
+  for d in ("bad1", "bad2", "bad3", "bad4", "bad5"):
     assert not (work / d / "metrics.jsonl").exists()

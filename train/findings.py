@@ -82,7 +82,8 @@ class FindingsConfig:
   num_render_workers: int | None = None  # render processes for demos and eval; None: one per core
   num_episodes: int = 300  # demo episodes (a variant's demos.num_episodes wins)
   deterministic_demos: bool = False  # teacher mean actions instead of samples
-  # >0: collect this many fresh teacher episodes once (seed demo_seed + 7919, stochastic) and pass
+  # >0: collect this many fresh teacher episodes once (seed demo_seed + 7919, stochastic, the
+  # experiment's common demo settings: top-level fields and "demos", not a variant's own) and pass
   # them to every finetune as --val-dataset: the table gains the held-out loss beside the train loss
   val_episodes: int = 0
   demo_seed: int = 0  # train.collect_demos --seed
@@ -472,7 +473,10 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
       _mark_done(ft_dir, st["ft_args"])
       timings["ft_s"] = time.perf_counter() - t0
     loss, loss_step = final_loss(ft_dir)
-    val_loss, _ = final_loss(ft_dir, "val_loss")
+    val_loss, val_step = final_loss(ft_dir, "val_loss")
+    if val_loss is not None and val_step != loss_step:
+      print(f"[findings] {tag}: the last finite val_loss is from step {val_step}, the train loss "
+            f"from step {loss_step}", flush=True)
 
     # closed-loop eval on the shared seeds
     if _stage_done(eval_dir, st["eval_args"], "summary.json"):
@@ -488,7 +492,8 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
             s: v[s] for s in STAGES},
         "demos": {**facts, "dir": str(data_dir), "reused": reused, "settings": st["demos"]},
         "ft": {"dir": str(ft_dir), "final_loss": loss, "final_loss_step": loss_step,
-               "final_val_loss": val_loss, "args": st["ft_args"]},
+               "final_val_loss": val_loss, "final_val_loss_step": val_step,
+               "args": st["ft_args"]},
         "eval": {"dir": str(eval_dir), "pooled": summary["pooled"], "per_seed": summary["per_seed"],
                  "seeds": summary["seeds"], "num_envs": summary["num_envs"],
                  "args": st["eval_args"]},

@@ -169,7 +169,13 @@ def split_validation(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, where: st
   if not cfg.val_dataset:
     return arrays, None, ""
   from mjx_octo.dataset import load_dataset
-  vds = load_dataset(cfg.val_dataset, verify="fast")
+  if Path(cfg.val_dataset).expanduser().resolve() == Path(where).resolve():
+    raise InputMismatch(f"--val-dataset {cfg.val_dataset} is --dataset itself, so nothing would "
+                        "be held out; use --val-episodes N to hold out its last N episodes")
+  try:
+    vds = load_dataset(cfg.val_dataset, verify="fast")
+  except Exception as e:  # noqa: BLE001 - any unreadable dataset: name the flag
+    raise InputMismatch(f"--val-dataset: {e}") from None
   vwhere = f"--val-dataset {vds.path}"
   try:
     val = data_lib.from_dataset(vds, cfg.cameras)
@@ -422,8 +428,11 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   except ValueError as e:
     raise InputMismatch(str(e)) from e
   check_dataset(arrays, cfg, str(ds.path))
+  num_episodes = len(arrays.episode_starts)  # the exported statistics are the whole dataset's
   arrays, val_arrays, val_source = split_validation(cfg, arrays, str(ds.path))
   meta = run_meta(cfg, arrays, model_input_shapes(cfg))
+  if val_arrays is not None:  # a resume with other held-out demos gets a note
+    meta["val"] = {"source": val_source, "windows": cfg.val_windows}
   meta["render"] = fmt.render_settings(ds.meta)  # a resume on re-rendered data gets a note
   ck = ckpt_lib.Checkpointer(out / "checkpoints", keep=cfg.keep)
   resume_step = ck.latest_step()
@@ -434,8 +443,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                           f"{resume_step}); resume (the default) or pick another --out")
     for note in ckpt_lib.check_meta(ck.restore_meta(resume_step), meta, where):
       log.warning("resume: %s", note)
-  stats = ckpt_lib.dataset_statistics(arrays.action_stats, arrays.num_frames,
-                                      len(arrays.episode_starts))
+  stats = ckpt_lib.dataset_statistics(arrays.action_stats, arrays.num_frames, num_episodes)
   mean = np.asarray(arrays.action_stats["mean"], np.float32)
   std = np.asarray(arrays.action_stats["std"], np.float32)
 
@@ -668,17 +676,21 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
         stopping = sigs.requested is not None or step >= stop_at or out_of_time
         if step % cfg.log_every == 0 or stopping:
           resolve(keep_last=False)
+          val_loss = None
+          # Like evals, its time is not training time. On a signal the checkpoint comes first.
+          if validate is not None and sigs.requested is None:
+            t0 = time.perf_counter()
+            val_loss = last["val_loss"] = validate(state)
+            dt = time.perf_counter() - t0
+            paused += dt
+            train_s -= dt
           now = time.perf_counter()
           sps = steps_log / max(now - t_log - paused, 1e-9)
           row = {"step": step, "loss": acc["loss"] / max(acc["n"], 1),
                  "grad_norm": acc["grad_norm"] / max(acc["n"], 1), "lr": last["lr"],
                  "steps_per_s": sps}
-          if validate is not None:  # like evals, its time is not training time
-            t0 = time.perf_counter()
-            row["val_loss"] = last["val_loss"] = validate(state)
-            dt = time.perf_counter() - t0
-            paused += dt
-            train_s -= dt
+          if val_loss is not None:
+            row["val_loss"] = val_loss
           if is_main:
             for key in ("loss", "lr", "grad_norm", "steps_per_s", "val_loss"):
               if key in row:

@@ -85,7 +85,8 @@ class FinetuneConfig:
   # --- held-out loss (mjx_octo.finetune.validation): demos the run never trains on
   val_episodes: int = 0  # hold the dataset's last N episodes out of training for val_loss; 0 = off
   val_dataset: str | None = None  # or: a separate dataset (same cameras) for val_loss
-  val_windows: int = 256  # fixed windows val_loss averages over (fewer if fewer val frames)
+  val_windows: int = 256  # fixed windows val_loss averages over (fewer if fewer val frames; rounded
+  #   up to whole batches)
   # --- outputs
   out: str = "runs/octo_ft"  # run dir: checkpoints, logs, eval results, export
   resume: bool = True  # continue from the newest checkpoint in out/checkpoints if there is one

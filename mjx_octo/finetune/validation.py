@@ -29,7 +29,9 @@ from mjx_octo.finetune.data import (DemoArrays, DeviceData, FrameIndex, assemble
 from mjx_octo.finetune.optim import merge_frozen
 from mjx_octo.finetune.resize import resize_cameras
 
-VAL_KEY_SALT = 0x5A1  # the val noise key: fixed per run seed, apart from the train keys
+# The val noise key: the run seed's key at a step no run reaches (int32 max), so no train
+# step's keys (``step_keys``: split(fold_in(rng, step))) can equal it.
+VAL_KEY_STEP = 2**31 - 1
 
 
 class ValSplitError(ValueError):
@@ -58,7 +60,7 @@ def hold_out(arrays: DemoArrays, num_episodes: int, where: str) -> tuple[DemoArr
 def val_frames(arrays: DemoArrays, num_windows: int, multiple: int) -> np.ndarray:
   """Current frames of the fixed val windows: evenly spread over every frame of the val
   episodes, ``num_windows`` of them (fewer if there are fewer frames), rounded up to a
-  multiple of ``multiple`` (the batch) by repeating frames."""
+  multiple of ``multiple`` (the batch) by repeating frames (they then weigh a little more)."""
   idx = frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)
   support = idx["frames"]
   n = min(num_windows, support.size)
@@ -124,7 +126,7 @@ def make_val_loss(module: nn.Module, loss_fn: Callable[..., tuple[jax.Array, Any
   def val_loss(params, frozen, val_batch, tasks, seed):
     full = merge_frozen(params, frozen)
     tasks_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch_size,) + x.shape[1:]), tasks)
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), VAL_KEY_SALT)
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), VAL_KEY_STEP)
     n = jax.tree.leaves(val_batch)[0].shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
     losses = jax.lax.map(lambda kc: one(full, tasks_b, kc[0], kc[1]), (keys, val_batch))
