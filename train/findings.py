@@ -584,7 +584,7 @@ def loss_note(rows: Sequence[Mapping[str, Any]], key: str = "final_loss",
   low = min(have, key=lambda r: r["ft"][key])
   top = max(r["eval"]["pooled"]["rate"] for r in have)
   tied = [r for r in have if r["eval"]["pooled"]["rate"] == top]
-  noun = label.split()[-2] if label.endswith(" loss") else label  # "train" / "held-out"
+  noun = label.split()[-2]  # "final train loss" -> "train", "held-out loss" -> "held-out"
   if len(tied) > 1:
     return (f"{len(tied)} variants tie on success ({100 * top:.1f}%) while their {label}es "
             f"differ (lowest: {low['variant']!r}, {low['ft'][key]:.4f}): the {noun} loss does "

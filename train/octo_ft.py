@@ -46,8 +46,7 @@ from mjx_octo.finetune.config import FinetuneConfig
 from mjx_octo.finetune.optim import count_params, make_optimizer, merge_frozen, split_frozen
 from mjx_octo.finetune.resize import ResizeError, check_resizable, describe, image_sizes_of
 from mjx_octo.finetune.state import TrainState, create_state, step_keys
-from mjx_octo.finetune.step import (compute_dtype, jit_step, make_train_step, octo_loss,
-                                    scan_steps)
+from mjx_octo.finetune.step import compute_dtype, jit_step, make_train_step, scan_steps
 from mjx_octo.finetune.validation import ValSplitError, hold_out, make_val_loss, make_val_set
 
 log = logging.getLogger("octo_ft")
@@ -502,8 +501,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     val_set = make_val_set(val_arrays, mean, std, num_windows=cfg.val_windows,
                            batch_size=cfg.batch_size, window=cfg.window,
                            horizon=cfg.action_horizon, mesh=mesh, source=val_source)
-    val_fn = make_val_loss(model.module, octo_loss, mesh, cfg.batch_size,
-                           image_sizes_of(model.example_batch))
+    val_fn = make_val_loss(model.module, mesh, cfg.batch_size, image_sizes_of(model.example_batch))
     val_info = {"source": val_set.source, "episodes": val_set.num_episodes,
                 "frames": val_set.num_frames, "windows": val_set.num_windows}
     log.info("val_loss: %d fixed windows from %d episodes (%d frames) of %s", val_set.num_windows,

@@ -211,6 +211,15 @@ def place_data(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray,
 # ---------------------------------------------------------------- host prefetch
 
 
+def gather_frames(arr: np.ndarray, frames: np.ndarray) -> np.ndarray:
+  """``arr[frames]`` for any shape of ``frames``, read in sorted order (kinder to a memmap)."""
+  flat = frames.reshape(-1)
+  order = np.argsort(flat, kind="stable")
+  got = np.empty((flat.size,) + arr.shape[1:], arr.dtype)
+  got[order] = arr[flat[order]]
+  return got.reshape(frames.shape + arr.shape[1:])
+
+
 class HostPrefetcher:
   """Gathers the step's images on the host, ahead of the step, in a background thread.
 
@@ -237,15 +246,8 @@ class HostPrefetcher:
   def _gather(self, first_step: int, steps: int) -> dict[str, jax.Array]:
     obs = [np.asarray(jax.device_get(self._sample_fn(s).obs)) for s in
            range(first_step, first_step + steps)]
-    out = {}
-    for k, arr in self._images.items():
-      frames = np.stack(obs)  # (steps, B, W)
-      flat = frames.reshape(-1)
-      order = np.argsort(flat, kind="stable")  # sorted reads are kinder to a memmap
-      got = np.empty((flat.size,) + arr.shape[1:], arr.dtype)
-      got[order] = arr[flat[order]]
-      out[k] = self._shard(got.reshape(frames.shape + arr.shape[1:]))
-    return out
+    frames = np.stack(obs)  # (steps, B, W)
+    return {k: self._shard(gather_frames(arr, frames)) for k, arr in self._images.items()}
 
   def _run(self) -> None:
     while not self._stop.is_set():

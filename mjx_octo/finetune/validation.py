@@ -25,9 +25,11 @@ from jax.sharding import Mesh
 
 from mjx_octo.finetune import parallel
 from mjx_octo.finetune.data import (DemoArrays, DeviceData, FrameIndex, assemble_batch,
-                                    frame_index, normalize_actions, window_index_at)
+                                    frame_index, gather_frames, normalize_actions,
+                                    window_index_at)
 from mjx_octo.finetune.optim import merge_frozen
 from mjx_octo.finetune.resize import resize_cameras
+from mjx_octo.finetune.step import broadcast_tasks, octo_loss
 
 # The val noise key: the run seed's key at a step no run reaches (int32 max), so no train
 # step's keys (``step_keys``: split(fold_in(rng, step))) can equal it.
@@ -88,13 +90,7 @@ def make_val_set(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray, *, num_w
   t = val_frames(arrays, num_windows, batch_size)
   wi = jax.device_get(window_index_at(index, jnp.asarray(t, jnp.int32), window, horizon))
   obs = np.asarray(wi.obs)
-  order = np.argsort(obs.reshape(-1), kind="stable")  # sorted reads are kinder to a memmap
-  images = {}
-  for k, arr in arrays.images.items():
-    flat = obs.reshape(-1)
-    got = np.empty((flat.size,) + arr.shape[1:], arr.dtype)
-    got[order] = arr[flat[order]]
-    images[k] = got.reshape(obs.shape + arr.shape[1:])
+  images = {k: gather_frames(arr, obs) for k, arr in arrays.images.items()}
   actions = normalize_actions(arrays.actions, mean, std)
   host = DeviceData(index=None, actions=actions, images={})
   batch = jax.device_get(assemble_batch(host, jax.tree.map(np.asarray, wi), images))
@@ -106,13 +102,12 @@ def make_val_set(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray, *, num_w
   return ValSet(placed, len(t), len(arrays.episode_starts), n_frames, source)
 
 
-def make_val_loss(module: nn.Module, loss_fn: Callable[..., tuple[jax.Array, Any]],
-                  mesh: Mesh, batch_size: int,
+def make_val_loss(module: nn.Module, mesh: Mesh, batch_size: int,
                   image_sizes: Mapping[str, Any] | None) -> Callable[..., jax.Array]:
   """Jitted ``val_loss(params, frozen, val_batch, tasks, seed) -> mean loss`` over the chunks.
 
-  ``loss_fn`` is the train step's ``octo_loss``; it runs with ``train=False`` (no
-  dropout) and the chunk's fixed key, and the frames are resized as in training.
+  The train step's ``octo_loss`` runs with ``train=False`` (no dropout) and the chunk's
+  fixed key, and the frames are resized as in training.
   """
 
   def one(params, tasks, key, chunk):
@@ -120,12 +115,12 @@ def make_val_loss(module: nn.Module, loss_fn: Callable[..., tuple[jax.Array, Any
     obs = dict(chunk["observation"])
     cams = {k: v for k, v in obs.items() if k.startswith("image_")}
     obs.update(resize_cameras(cams, image_sizes))
-    loss, _ = loss_fn(module, params, {**chunk, "observation": obs}, tasks, key, train=False)
+    loss, _ = octo_loss(module, params, {**chunk, "observation": obs}, tasks, key, train=False)
     return loss
 
   def val_loss(params, frozen, val_batch, tasks, seed):
     full = merge_frozen(params, frozen)
-    tasks_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch_size,) + x.shape[1:]), tasks)
+    tasks_b = broadcast_tasks(tasks, batch_size)
     base = jax.random.fold_in(jax.random.PRNGKey(seed), VAL_KEY_STEP)
     n = jax.tree.leaves(val_batch)[0].shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
