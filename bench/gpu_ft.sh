@@ -1,6 +1,7 @@
 # One device call for the headline (issues 5/6): from-scratch Octo on the default 300 stochastic
-# demos, then closed-loop success over 3 seeds x 256 episodes beside the teacher; also the env
-# throughput and the demo dataset's end-to-end time (issues 2/3). bench/gpu_all.sh has the rest.
+# demos, then closed-loop success over 4 seeds x 256 episodes (1024: issue 6's throughput count)
+# beside the teacher; also the env throughput and the demo dataset's end-to-end time (issues
+# 2/3). bench/gpu_all.sh has the rest.
 # Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
 # Usage on the device:  source bench/device_env.sh && FT_SECS=240 bash bench/gpu_ft.sh
 # FT_MODEL (octo_small) and FT_SECS (training seconds, --time-limit-s) scale it to the lease;
@@ -25,7 +26,7 @@ stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --see
 stage_env
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
-stage eval_octo_more 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2} \
+stage eval_octo_more 180 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2,3} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_octo_more \
   --name "Octo finetuned"
 stage eval_official 60 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \

@@ -621,7 +621,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
   last = {"loss": None, "lr": None, "grad_norm": None, "val_loss": None}
   metrics_f = open(out / "metrics.jsonl", "a") if is_main else None
   t_log, steps_log, paused = time.perf_counter(), 0, 0.0
-  train_s, t_train0 = 0.0, time.perf_counter()  # train_s: minus the evals' time, until the end
+  t_train0, not_training_s = time.perf_counter(), 0.0  # evals and val passes: not training time
   status = "done"
 
   def resolve(keep_last: bool) -> None:
@@ -670,7 +670,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
         bar.update(n)
         steps_log += n
         out_of_time = bool(cfg.time_limit_s) and \
-            time.perf_counter() - t_train0 + train_s >= cfg.time_limit_s  # evals do not count
+            time.perf_counter() - t_train0 - not_training_s >= cfg.time_limit_s
         stopping = sigs.requested is not None or step >= stop_at or out_of_time
         if step % cfg.log_every == 0 or stopping:
           resolve(keep_last=False)
@@ -681,7 +681,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
             val_loss = last["val_loss"] = validate(state)
             dt = time.perf_counter() - t0
             paused += dt
-            train_s -= dt
+            not_training_s += dt
           now = time.perf_counter()
           sps = steps_log / max(now - t_log - paused, 1e-9)
           row = {"step": step, "loss": acc["loss"] / max(acc["n"], 1),
@@ -711,7 +711,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
           evaluator(merge_frozen(state.params, frozen), step, final=False)
           dt = time.perf_counter() - t0
           paused += dt
-          train_s -= dt
+          not_training_s += dt
         if stopping:
           if sigs.requested is not None:
             status = "interrupted"
@@ -731,7 +731,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
     bar.close()
     if metrics_f is not None:
       metrics_f.close()
-  train_s += time.perf_counter() - t_train0
+  train_s = time.perf_counter() - t_train0 - not_training_s
   done_steps = int(jax.device_get(state.step)) - start
   info = {"status": status, "steps": int(jax.device_get(state.step)), "final_loss": last["loss"],
           "train_s": train_s, "steps_per_s_overall": done_steps / max(train_s, 1e-9)}
