@@ -7,12 +7,11 @@
 set -u
 R=/tmp/run PACK=all
 source bench/gpu_lib.sh
-stage sac 120 python3 -m train.sac_brax --preset sac_default --out $R/sac
+stage_sac
 # the "about 60K images" scale: this teacher needs ~3 steps an episode, so 10K episodes
 stage demos 150 python3 bench/bench_demos.py --teacher mjx_octo/pretrained/teacher_sac \
   --num-envs 300,1000,10000 --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos.json
-stage ft_bench 130 python3 bench/bench_finetune.py --presets octo_base,octo_small,octo_tiny --batch-sizes 16 \
-  --steps 200 --steps-per-call 10 --out $R/bench_ft.json
+stage_ft_bench 130 octo_base,octo_small,octo_tiny
 stage_octo_base 130 100
 stage_render
 pack

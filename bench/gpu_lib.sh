@@ -15,6 +15,10 @@ stage_env() { stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16
   --out "$R/bench_env.json"; }
 stage_render() { stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 \
   --out "$R/bench_render.json"; }
+stage_sac() { stage sac 120 python3 -m train.sac_brax --preset sac_default --out "$R/sac"; }
+stage_ft_bench() {  # stage_ft_bench SECONDS PRESETS: finetune steps/s at batch 16
+  stage ft_bench "$1" python3 bench/bench_finetune.py --presets "$2" --batch-sizes 16 \
+    --steps 200 --steps-per-call 10 --out "$R/bench_ft.json"; }
 stage_octo_base() {  # stage_octo_base SECONDS BENCH_BUDGET_S
   stage octo "$1" python3 bench/bench_octo.py --presets octo_base --time-budget-s "$2" \
     --out "$R/bench_octo.json"; }

@@ -8,11 +8,10 @@ R=/tmp/short PACK=short
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 stage_env
-stage sac 120 python3 -m train.sac_brax --preset sac_default --out $R/sac
+stage_sac
 stage demos 110 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 300,10000 \
   --e2e-episodes 300 --gl-backend egl --out $R/bench_demos.json
-stage ft_bench 130 python3 bench/bench_finetune.py --presets octo_base --batch-sizes 16 \
-  --steps 200 --steps-per-call 10 --out $R/bench_ft.json
+stage_ft_bench 130 octo_base
 stage_render
 stage_octo_base 100 70
 pack
