@@ -30,7 +30,6 @@ def octo_reference() -> Path:
   return ref
 
 
-
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
   """Drop every module's compiled XLA programs when it ends. The whole suite runs in one

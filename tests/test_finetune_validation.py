@@ -34,11 +34,15 @@ def test_held_out_episodes_never_reach_the_train_sampler():
       V.hold_out(arrays, bad, "ds")
 
 
+def val_support(arrays):
+  return D.frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)["frames"]
+
+
 def test_val_frames_spread_over_the_val_episodes_and_fill_whole_batches():
   _, val = V.hold_out(make_arrays(LENGTHS), 2, "ds")  # val frames 16..22 (7 of them)
-  t = V.val_frames(val, 100, 4)
+  t = V.val_frames(val_support(val), 100, 4)
   assert len(t) == 8 and set(t.tolist()) == set(range(16, 23))  # 7 frames, one repeated
-  t = V.val_frames(val, 3, 2)
+  t = V.val_frames(val_support(val), 3, 2)
   assert len(t) == 4 and t[0] == 16 and t[-1] == 22 and np.all(np.diff(t) > 0)
 
 
@@ -53,7 +57,7 @@ def test_val_set_holds_the_windows_of_its_frames():
   prim = b["observation"]["image_primary"]
   assert prim.shape == (2, 4, 2, 8, 8, 3)  # (chunks, batch, window, H, W, C)
   cur = prim[:, :, -1, 0, 0, 0].reshape(-1)  # pixel (0, 0) encodes the frame id
-  np.testing.assert_array_equal(cur, V.val_frames(val, 8, 4))
+  np.testing.assert_array_equal(cur, V.val_frames(val_support(val), 8, 4))
   # window history: frame 16 is a 1-frame episode, so its previous slot is padding
   tpm = b["observation"]["timestep_pad_mask"].reshape(8, 2)
   prev = prim[:, :, 0, 0, 0, 0].reshape(-1)

@@ -624,6 +624,16 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
   t_train0, not_training_s = time.perf_counter(), 0.0  # evals and val passes: not training time
   status = "done"
 
+  def off_the_clock(fn: Callable[[], Any]) -> Any:
+    """Run an eval or a val pass: its time counts neither in steps/s nor in --time-limit-s."""
+    nonlocal paused, not_training_s
+    t0 = time.perf_counter()
+    got = fn()
+    dt = time.perf_counter() - t0
+    paused += dt
+    not_training_s += dt
+    return got
+
   def resolve(keep_last: bool) -> None:
     """Fetch and check the metrics of dispatched calls (all but the newest if keep_last)."""
     nonlocal pending
@@ -675,13 +685,9 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
         if step % cfg.log_every == 0 or stopping:
           resolve(keep_last=False)
           val_loss = None
-          # Like evals, its time is not training time. On a signal the checkpoint comes first.
+          # On a signal the checkpoint comes first.
           if validate is not None and sigs.requested is None:
-            t0 = time.perf_counter()
-            val_loss = last["val_loss"] = validate(state)
-            dt = time.perf_counter() - t0
-            paused += dt
-            not_training_s += dt
+            val_loss = last["val_loss"] = off_the_clock(lambda: validate(state))
           now = time.perf_counter()
           sps = steps_log / max(now - t_log - paused, 1e-9)
           row = {"step": step, "loss": acc["loss"] / max(acc["n"], 1),
@@ -707,11 +713,7 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
         if evaluator is not None and cfg.eval_every and step % cfg.eval_every == 0 \
             and step < cfg.num_steps and not stopping:
           resolve(keep_last=False)
-          t0 = time.perf_counter()
-          evaluator(merge_frozen(state.params, frozen), step, final=False)
-          dt = time.perf_counter() - t0
-          paused += dt
-          not_training_s += dt
+          off_the_clock(lambda: evaluator(merge_frozen(state.params, frozen), step, final=False))
         if stopping:
           if sigs.requested is not None:
             status = "interrupted"

@@ -59,12 +59,11 @@ def hold_out(arrays: DemoArrays, num_episodes: int, where: str) -> tuple[DemoArr
   return train, val
 
 
-def val_frames(arrays: DemoArrays, num_windows: int, multiple: int) -> np.ndarray:
-  """Current frames of the fixed val windows: evenly spread over every frame of the val
-  episodes, ``num_windows`` of them (fewer if there are fewer frames), rounded up to a
-  multiple of ``multiple`` (the batch) by repeating frames (they then weigh a little more)."""
-  idx = frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)
-  support = idx["frames"]
+def val_frames(support: np.ndarray, num_windows: int, multiple: int) -> np.ndarray:
+  """Current frames of the fixed val windows: evenly spread over ``support`` (every frame of
+  the val episodes, ``frame_index(...)["frames"]``), ``num_windows`` of them (fewer if there
+  are fewer frames), rounded up to a multiple of ``multiple`` (the batch) by repeating frames
+  (they then weigh a little more)."""
   n = min(num_windows, support.size)
   n = -(-n // multiple) * multiple
   pick = np.round(np.linspace(0, support.size - 1, n)).astype(np.int64)
@@ -87,7 +86,7 @@ def make_val_set(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray, *, num_w
   """Gather the val windows once, on the host (they never change), and place them."""
   idx = frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)
   index = FrameIndex(*(jnp.asarray(idx[k]) for k in FrameIndex._fields))
-  t = val_frames(arrays, num_windows, batch_size)
+  t = val_frames(idx["frames"], num_windows, batch_size)
   wi = jax.device_get(window_index_at(index, jnp.asarray(t, jnp.int32), window, horizon))
   obs = np.asarray(wi.obs)
   images = {k: gather_frames(arr, obs) for k, arr in arrays.images.items()}
