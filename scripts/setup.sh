@@ -5,14 +5,17 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
-for lib in libOSMesa.so.8 libEGL.so.1; do
+# OSMesa renders on CPU; Mesa's EGL (llvmpipe through the swrast DRI driver) lets the tests
+# run the EGL path that GPU hosts use.
+for lib in libOSMesa.so.8 libEGL.so.1 libEGL_mesa.so.0; do
   ldconfig -p 2>/dev/null | grep -q "$lib" || need_apt+=("$lib")
 done
+compgen -G "/usr/lib/x86_64-linux-gnu/dri/swrast_dri.so" >/dev/null || need_apt+=(swrast)
 if ((${#need_apt[@]})); then
   echo "[setup] installing system GL libraries (OSMesa for CPU rendering, EGL for GPU hosts)"
   SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libosmesa6 libegl1 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
 fi
 
 PY=${PYTHON:-python3}
