@@ -89,6 +89,12 @@ def _same(a, b, atol: float = 0.0) -> bool:
   return exact and close
 
 
+# The policy runs inside the rollout's scan and again here, compiled apart, so float32 rounding
+# may differ in the last bits (seen in CI: 5e-9 on a 1.3e-3 action); a label taken from the
+# executed, noisy action would be off by ~0.3.
+F32 = dict(rtol=1e-5, atol=1e-6)
+
+
 def test_seeded_rollouts_repeat_and_ignore_chunking():
   a, b = _roll(seed=3), _roll(seed=3)
   assert _same(a, b)
@@ -109,7 +115,7 @@ def test_deterministic_repeats_stochastic_varies():
   assert not np.allclose(det1.teacher_action[:, 0], sto1.teacher_action[:, 0])
   # the deterministic action is the policy mean at each recorded state
   mean = jax.vmap(lambda o: POLICY.act(o, jax.random.PRNGKey(0), True))(det1.state[:, 0])
-  np.testing.assert_allclose(det1.teacher_action[:, 0], mean, rtol=1e-6)
+  np.testing.assert_allclose(det1.teacher_action[:, 0], mean, **F32)
 
 
 def test_episode_boundaries_and_applied_action():
@@ -158,7 +164,7 @@ def test_action_noise_perturbs_the_path_not_the_labels():
   mean = jax.vmap(lambda o: POLICY.act(o, jax.random.PRNGKey(0), True))
   for e in range(noisy.num_episodes):
     n = noisy.length[e]
-    np.testing.assert_allclose(noisy.teacher_action[e, :n], mean(noisy.state[e, :n]), rtol=1e-6)
+    np.testing.assert_allclose(noisy.teacher_action[e, :n], mean(noisy.state[e, :n]), **F32)
     delta = np.clip(noisy.qpos[e, :n] + SCALE * noisy.teacher_action[e, :n], LO, HI) - noisy.qpos[e, :n]
     np.testing.assert_allclose(noisy.action[e, :n], delta, atol=1e-6)
     if n > 1:  # and the env did not apply them: the next frame is off the labelled delta
