@@ -15,7 +15,7 @@ V=.venv312
 [[ -x $V/bin/python ]] || "$PY" -m venv $V
 # JAX 0.11.2 and numpy 2.5.2 as on the device image; the rest from pyproject.toml's pins,
 # minus its JAX/numpy lines, which name the Python 3.11 set.
-pins=$(python3 - <<'PY'
+pins=$("$PY" - <<'PY'
 import re, tomllib
 deps = tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]
 print(" ".join(d for d in deps if not re.match(r"(jax|jaxlib|numpy)\b", d)))
