@@ -10,7 +10,7 @@ need_apt=()
 for lib in libOSMesa.so.8 libEGL.so.1 libEGL_mesa.so.0; do
   ldconfig -p 2>/dev/null | grep -q "$lib" || need_apt+=("$lib")
 done
-compgen -G "/usr/lib/x86_64-linux-gnu/dri/swrast_dri.so" >/dev/null || need_apt+=(swrast)
+compgen -G "/usr/lib/*/dri/swrast_dri.so" >/dev/null || need_apt+=(swrast_dri.so)
 if ((${#need_apt[@]})); then
   echo "[setup] installing system GL libraries (OSMesa for CPU rendering, EGL for GPU hosts)"
   SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"

@@ -119,18 +119,17 @@ def test_dead_worker_is_a_clear_error(model):
       r.render(qpos, target)
 
 
-def test_egl_workers_render_the_osmesa_pixels(model):
+def test_egl_workers_render_the_osmesa_pixels(pool, model):
   """GPU hosts render through EGL; here Mesa's EGL runs the same llvmpipe as OSMesa, so the EGL
-  path (context, offscreen buffer, readback) must give the very same pixels."""
+  path (context, offscreen buffer, readback) must give the very same pixels. (The worker itself
+  fails if mujoco picked another backend.)"""
   import subprocess
   libs = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True).stdout
   if "libEGL_mesa" not in libs:
     pytest.skip("no Mesa EGL vendor (scripts/setup.sh installs libegl-mesa0)")
   qpos, target = random_states(3, seed=3)
-  with BatchRenderer(num_workers=1, backend="osmesa", model_xml=model) as r:
-    ref_o, ref_w = r.render(qpos, target)
+  ref_o, ref_w = pool.render(qpos, target)  # the module's OSMesa pool
   with BatchRenderer(num_workers=1, backend="egl", model_xml=model) as r:
-    assert r.backend == "egl"
     egl_o, egl_w = r.render(qpos, target)
   assert (green_pixels(egl_o) > 20).all()
   np.testing.assert_array_equal(egl_o, ref_o)
