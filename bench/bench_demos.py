@@ -60,6 +60,17 @@ def random_teacher_dir(path: Path) -> Path:
   return path
 
 
+def host_info() -> dict:
+  return {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()}
+
+
+def save_partial(cfg: BenchDemosConfig, rows: list[dict]) -> None:
+  """A lease cut short keeps the rows measured so far."""
+  if cfg.out:
+    write_json(cfg.out, {"config": dataclasses.asdict(cfg), "host": host_info(), "rollout": rows,
+                         "end_to_end": None, "partial": True})
+
+
 def rollout_rows(teacher_dir: Path, counts: list[int], cfg: BenchDemosConfig) -> list[dict]:
   import jax
 
@@ -80,6 +91,7 @@ def rollout_rows(teacher_dir: Path, counts: list[int], cfg: BenchDemosConfig) ->
            "device": str(jax.devices()[0])}
     rows.append(row)
     print(json.dumps(row), flush=True)
+    save_partial(cfg, rows)
   return rows
 
 
@@ -123,7 +135,7 @@ def main() -> dict:
     e2e = e2e_row(teacher_dir, cfg, random_teacher, work) if cfg.e2e_episodes else None
   finally:
     shutil.rmtree(work, ignore_errors=True)
-  host = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()}
+  host = host_info()
   result = {"config": dataclasses.asdict(cfg), "host": host, "rollout": rows, "end_to_end": e2e}
   if cfg.out:
     write_json(cfg.out, result)
