@@ -129,7 +129,8 @@ def test_tiny_sweep_end_to_end(real_stack, tmp_path, capsys):
   from train.eval import main
   tdir = make_tiny_teacher(tmp_path / "teacher")
   s_t = main(["--policy", "teacher", "--checkpoint", str(tdir), "--stochastic",
-              "--video-episodes", "2", "--out", str(tmp_path / "teacher_eval"), *COMMON])
+              "--video-episodes", "2", "--shadows", "True", "--out", str(tmp_path / "teacher_eval"),
+              *COMMON])
   s_r = main(["--policy", "random", "--video-episodes", "0", "--out", str(tmp_path / "rand_eval"),
               *COMMON])
   out = capsys.readouterr().out
@@ -145,6 +146,7 @@ def test_tiny_sweep_end_to_end(real_stack, tmp_path, capsys):
     assert [(r.seed, r.episode) for r in recs] == [(0, 0), (0, 1), (1, 0), (1, 1)]
     assert json.loads((root / "summary.json").read_text())["name"] == s["name"]
   assert s_t["name"] == "teacher-stoch" and s_t["info"]["params"] > 0
+  assert s_t["render"]["shadows"] is True and s_r["render"] is None  # --shadows reached the video
   video = tmp_path / "teacher_eval" / s_t["files"]["video"]
   assert video.suffix in (".mp4", ".gif") and video.stat().st_size > 1000
   # Same seeds, same episodes, whatever the policy.

@@ -42,6 +42,7 @@ class EvalConfig:
   video_fps: int = 20
   gl_backend: str = "osmesa"  # osmesa (CPU) or egl (GPU hosts)
   num_render_workers: int | None = None  # None: one per core
+  shadows: bool | None = None  # None: as the training frames were; True/False: a deliberate look shift
   training_curve: bool = False  # evaluate every checkpoint of the run dir --checkpoint
   policy_module: tuple[str, ...] = ()  # extra modules to import; they may register loaders
   tables_from: tuple[str, ...] = ()  # print a headline table from these eval dirs and exit
@@ -160,10 +161,15 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       needs_images = bool(policy.needs_images)
       if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):
         from render.batch_renderer import BatchRenderer
-        look = dict(getattr(policy, "render_kwargs", None) or {})
+        trained_look = dict(getattr(policy, "render_kwargs", None) or {})
+        look = {**trained_look, **({} if cfg.shadows is None else {"shadows": cfg.shadows})}
         renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
                                  **look)
-        if look:
+        if look != trained_look and needs_images:
+          print(f"[eval] --shadows {cfg.shadows}: rendering {renderer.look}, not the training "
+                f"frames' look {trained_look or '(renderer defaults)'}: a deliberate visual shift",
+                flush=True)
+        elif trained_look:
           print(f"[eval] rendering as the training frames were: {renderer.look} "
                 "(offsamples None = the model's MSAA)", flush=True)
       tag = f" checkpoint step {c['step']}" if c["step"] is not None else ""
