@@ -60,15 +60,17 @@ def random_teacher_dir(path: Path) -> Path:
   return path
 
 
-def host_info() -> dict:
-  return {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()}
+def result_doc(cfg: BenchDemosConfig, rows: list[dict], e2e: dict | None,
+               partial: bool = False) -> dict:
+  host = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()}
+  doc = {"config": dataclasses.asdict(cfg), "host": host, "rollout": rows, "end_to_end": e2e}
+  return {**doc, "partial": True} if partial else doc
 
 
 def save_partial(cfg: BenchDemosConfig, rows: list[dict]) -> None:
   """A lease cut short keeps the rows measured so far."""
   if cfg.out:
-    write_json(cfg.out, {"config": dataclasses.asdict(cfg), "host": host_info(), "rollout": rows,
-                         "end_to_end": None, "partial": True})
+    write_json(cfg.out, result_doc(cfg, rows, None, partial=True))
 
 
 def rollout_rows(teacher_dir: Path, counts: list[int], cfg: BenchDemosConfig) -> list[dict]:
@@ -135,8 +137,8 @@ def main() -> dict:
     e2e = e2e_row(teacher_dir, cfg, random_teacher, work) if cfg.e2e_episodes else None
   finally:
     shutil.rmtree(work, ignore_errors=True)
-  host = host_info()
-  result = {"config": dataclasses.asdict(cfg), "host": host, "rollout": rows, "end_to_end": e2e}
+  result = result_doc(cfg, rows, e2e)
+  host = result["host"]
   if cfg.out:
     write_json(cfg.out, result)
   print(f"\ndemo collection on {host['host']} ({host['cpus']} CPUs)"
