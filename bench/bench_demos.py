@@ -26,6 +26,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+# JAX's GPU client grabs 75% of device memory when it starts, and keeps it. The rollout rows
+# run in this process and the end-to-end row in a child, which then found too little left
+# (CUDA_ERROR_OUT_OF_MEMORY on an H200, 2026-12-20). So this process takes memory only as
+# it needs it, and the child gets the user's own setting back. Read when the backend starts.
+PREALLOCATE_ENV = "XLA_PYTHON_CLIENT_PREALLOCATE"
+_USER_PREALLOCATE = os.environ.get(PREALLOCATE_ENV)
+os.environ[PREALLOCATE_ENV] = "false"
+
 from mjx_octo.config import cli, write_json  # noqa: E402
 
 
@@ -97,6 +105,16 @@ def rollout_rows(teacher_dir: Path, counts: list[int], cfg: BenchDemosConfig) ->
   return rows
 
 
+def child_env() -> dict[str, str]:
+  """The environment for ``train.collect_demos``: ours, with the user's preallocation."""
+  env = dict(os.environ)
+  if _USER_PREALLOCATE is None:
+    env.pop(PREALLOCATE_ENV, None)
+  else:
+    env[PREALLOCATE_ENV] = _USER_PREALLOCATE
+  return env
+
+
 def e2e_row(teacher_dir: Path, cfg: BenchDemosConfig, random_teacher: bool, work: Path) -> dict:
   out = Path(cfg.keep_dataset) if cfg.keep_dataset else work / "demos"
   cmd = [sys.executable, "-m", "train.collect_demos", "--teacher", str(teacher_dir),
@@ -107,7 +125,7 @@ def e2e_row(teacher_dir: Path, cfg: BenchDemosConfig, random_teacher: bool, work
   cmd += ["--keep-failures"] if random_teacher else []
   cmd += [] if cfg.fsync else ["--no-fsync"]
   t0 = time.perf_counter()
-  proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+  proc = subprocess.run(cmd, cwd=ROOT, env=child_env(), capture_output=True, text=True)
   wall = time.perf_counter() - t0
   if proc.returncode != 0:
     raise SystemExit(f"bench_demos: collect_demos failed ({proc.returncode}):\n{proc.stderr[-4000:]}")

@@ -1,0 +1,44 @@
+"""bench/bench_demos.py must leave GPU memory for its ``train.collect_demos`` child.
+
+On an H200 the child died with CUDA_ERROR_OUT_OF_MEMORY because the parent's JAX client had
+preallocated 75% of the card. The parent now allocates on demand; the child keeps the user's
+setting. Checked in fresh interpreters, since the module sets the variable when imported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+VAR = "XLA_PYTHON_CLIENT_PREALLOCATE"
+
+_PROBE = f"""
+import importlib.util, json, os, subprocess, sys
+spec = importlib.util.spec_from_file_location("bench_demos", {str(REPO / "bench" / "bench_demos.py")!r})
+mod = importlib.util.module_from_spec(spec)
+sys.modules[spec.name] = mod
+spec.loader.exec_module(mod)
+child = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get({VAR!r}, 'unset'))"],
+                       env=mod.child_env(), capture_output=True, text=True, check=True)
+print(json.dumps({{"parent": os.environ.get({VAR!r}), "child": child.stdout.strip()}}))
+"""
+
+
+@pytest.mark.parametrize("user_value, child_sees", [(None, "unset"), ("true", "true"),
+                                                    ("false", "false")])
+def test_parent_allocates_on_demand_child_keeps_user_setting(user_value: str | None,
+                                                              child_sees: str) -> None:
+  env = {k: v for k, v in os.environ.items() if k != VAR}
+  if user_value is not None:
+    env[VAR] = user_value
+  proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, cwd=REPO, capture_output=True,
+                        text=True, timeout=120)
+  assert proc.returncode == 0, proc.stderr
+  seen = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert seen == {"parent": "false", "child": child_sees}
