@@ -31,16 +31,18 @@ def fake_run(cmd, **kw):  # record what e2e_row hands collect_demos, then fail i
   passed.update(cmd=cmd, env=kw.get("env"))
   return types.SimpleNamespace(returncode=1, stdout="", stderr="")
 subprocess.run = fake_run
-try:
-  mod.e2e_row(Path("teacher"), mod.BenchDemosConfig(e2e_episodes=1), False, Path(tempfile.mkdtemp()))
-except SystemExit:
-  pass
+with tempfile.TemporaryDirectory() as work:
+  try:
+    mod.e2e_row(Path("teacher"), mod.BenchDemosConfig(e2e_episodes=1), False, Path(work))
+  except SystemExit:
+    pass
 subprocess.run = real_run
 child = real_run([sys.executable, "-c", "import os; print(os.environ.get({VAR!r}, 'unset'))"],
                  env=passed["env"], capture_output=True, text=True, check=True)
 print(json.dumps({{"parent": os.environ.get({VAR!r}), "child": child.stdout.strip(),
                   "module": passed["cmd"][2]}}))
 """
+
 
 @pytest.mark.parametrize("user_value, child_sees", [(None, "unset"), ("true", "true"),
                                                     ("false", "false")])
