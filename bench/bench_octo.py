@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/trace_summary.py
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -456,7 +457,30 @@ def bench_train(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -> dict:
   if xla_flops:
     res.update(mfu_xla=xla_flops / step_s / peak,
                xla_over_analytic=xla_flops / flops if flops else None)
+  if args.profile_dir:
+    res["profile"] = profile_steps(compiled, state, batch, args,
+                                   Path(args.profile_dir) / _slug(f"{ctx.name}_{v.label}"))
   return res
+
+
+def _slug(label: str) -> str:
+  return "".join(c if c.isalnum() else "_" for c in label).strip("_")
+
+
+def profile_steps(compiled: Callable, state: dict, batch: dict, args: argparse.Namespace,
+                  where: Path) -> dict:
+  """A few already-compiled steps under the profiler; what their kernels took."""
+  from trace_summary import summarize, table
+
+  where.mkdir(parents=True, exist_ok=True)
+  with jax.profiler.trace(str(where), create_perfetto_trace=True):
+    for _ in range(args.profile_steps):
+      state, loss = compiled(state, batch)
+    jax.block_until_ready((state, loss))
+  summary = summarize(where)
+  summary["steps"] = args.profile_steps
+  log(f"profile ({args.profile_steps} steps, {where}):\n{table(summary)}")
+  return summary
 
 
 def _rel_l2(a: np.ndarray, b: np.ndarray) -> float:
@@ -642,6 +666,10 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
                  help="override the transformer depth (default: the preset's; --quick: 1)")
   p.add_argument("--fast-compile", action=argparse.BooleanOptionalAction, default=None,
                  help="XLA backend optimisation off for train / loss-check programs (--quick)")
+  p.add_argument("--profile-dir", default=None,
+                 help="also trace --profile-steps train steps per train row with jax.profiler "
+                      "into DIR/<label>, and report the device's busy fraction and top kernels")
+  p.add_argument("--profile-steps", type=int, default=3)
   p.add_argument("--seed", type=int, default=0)
   args = p.parse_args(argv)
   defaults = dict(presets="octo_base", latency_batch=1, throughput_batch=256,

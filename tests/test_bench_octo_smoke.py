@@ -24,7 +24,8 @@ def _load_bench():
 def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
   bench = _load_bench()
   out = tmp_path / "octo_quick.json"
-  result = bench.main(["--quick", "--out", str(out)])
+  result = bench.main(["--quick", "--out", str(out), "--profile-dir", str(tmp_path / "prof"),
+                       "--profile-steps", "2"])
   printed = capsys.readouterr().out.strip().splitlines()
   data = json.loads(out.read_text())
   assert data["table"] == result["table"]
@@ -56,6 +57,13 @@ def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
               "compile_s", "loss_first", "loss_last"):
     assert train[key] > 0, key
   assert train["xla_flops_per_step"] is None or train["xla_flops_per_step"] > 0
+  # --profile-dir: the traced steps' busy fraction and kernels (XLA's CPU threads here)
+  prof = train["profile"]
+  assert prof["steps"] == 2 and prof["lanes"] == "cpu xla threads" and prof["events"] > 0
+  assert 0 < prof["busy_ms"] <= prof["span_ms"] and 0 < prof["busy_fraction"] <= 1
+  assert prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
+  assert sum(k["share"] for k in prof["kernels"]) <= 1 + 1e-9
+  assert Path(prof["trace"]).is_relative_to(tmp_path / "prof")
 
   checks = rows["loss_check"]["checks"]
   assert checks["xla_fp32"]["status"] == "ok" and checks["xla_fp32"]["match"], checks["xla_fp32"]

@@ -151,11 +151,12 @@ def test_policy_num_samples_averages_denoised_chunks():
 def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   pytest.importorskip("mjx_octo.envs")
   from test_dataset import random_teacher
+  from mjx_octo.compilation import enable_compile_cache
   from train import octo_ft
   from train.collect_demos import main as collect_demos
 
   cache = tmp_path_factory.getbasetemp() / "ft_xla"
-  octo_ft.enable_compile_cache(str(cache))
+  enable_compile_cache(str(cache))
   teacher = random_teacher(tmp_path / "teacher")
   collect_demos(["--teacher", str(teacher), "--num-episodes", "2", "--num-steps", "4",
                  "--out", str(tmp_path / "data"), "--keep-failures", "--num-workers", "1",

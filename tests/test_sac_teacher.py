@@ -210,10 +210,20 @@ def test_tiny_sac_run_trains_saves_loads_evaluates(tmp_path, capsys):
 
   out = tmp_path / "run"
   t0 = time.time()
-  summary = sac_brax.main([*TINY, "--out", str(out)])
+  summary = sac_brax.main([*TINY, "--out", str(out), "--compile-cache", str(tmp_path / "xla")])
   train_s = time.time() - t0
   printed = capsys.readouterr().out
   assert "steps/s" in printed and "eval success" in printed and "| deterministic |" in printed
+  # where the launch's seconds went: brax's programs by name, all compiled cold
+  assert "training's XLA compile" in printed
+  compiled = summary["train_compile"]
+  assert compiled["cache_hits"] == 0 and compiled["backend_compile_s"] > 0
+  assert "jit(generate_eval_unroll)" in compiled["compile_s_by_function"]  # brax's evaluator
+  at_evals = compiled["at_evals"]  # --num-evals 1: brax skips the step-0 eval
+  assert len(at_evals) == 1 and at_evals[0]["env_steps"] == summary["env_steps"], at_evals
+  assert 0 < at_evals[0]["compile_s_since_last_eval"] <= compiled["backend_compile_s"]
+  assert "(XLA compile +" in printed
+  assert list((tmp_path / "xla").iterdir())  # --compile-cache took effect
 
   # run dir layout
   assert (out / "config.json").exists() and (out / "train_summary.json").exists()

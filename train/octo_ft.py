@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_octo.compilation import enable_compile_cache
 from mjx_octo.config import cli, to_dict, write_json
 from mjx_octo.finetune import checkpointing as ckpt_lib
 from mjx_octo.finetune import data as data_lib
@@ -395,13 +396,6 @@ def _setup_logging() -> None:
     lg.propagate = False
   for noisy in ("absl", "jax._src.xla_bridge", "orbax", "jax._src.dispatch"):
     logging.getLogger(noisy).setLevel(logging.WARNING)
-
-
-def enable_compile_cache(path: str) -> None:
-  """Persistent XLA cache: a rerun (or a resume) skips the model's compiles."""
-  jax.config.update("jax_compilation_cache_dir", str(Path(path).expanduser()))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def run(cfg: FinetuneConfig) -> dict[str, Any]:

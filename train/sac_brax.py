@@ -22,6 +22,7 @@ from typing import Any, Mapping, Sequence  # noqa: E402
 import jax  # noqa: E402
 
 import mjx_octo  # noqa: E402,F401  (installs the jax.device_put_replicated shim)
+from mjx_octo.compilation import CompileTimes, enable_compile_cache  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
 from mjx_octo.teacher import checkpoint  # noqa: E402
 from mjx_octo.teacher.evaluate import evaluate_teacher  # noqa: E402
@@ -44,6 +45,9 @@ class SacBraxArgs(SacConfig):
   """Teacher dir, or a run dir holding teacher/ (for --eval-only)."""
   eval_seed: int = 12345
   """Key of the final / --eval-only evaluation (targets and action noise)."""
+  compile_cache: str | None = "~/.cache/mjx_octo/jax"
+  """Persistent XLA cache dir shared with train.octo_ft (None: off). A warm cache
+  shortens the next launch; the summary records the seconds it saved."""
 
 
 def _log(msg: str) -> None:
@@ -55,12 +59,16 @@ def _device() -> str:
   return f"{d.platform}:{getattr(d, 'device_kind', '?')} x{jax.device_count()}"
 
 
-def _progress_printer(cfg: SacConfig, writer: Any):
+def _progress_printer(cfg: SacConfig, writer: Any, compile_times: CompileTimes,
+                      compile_at_evals: list[dict[str, float]]):
   def progress(step: int, m: Mapping[str, float]) -> None:
     success = m.get(EVAL_SUCCESS_KEY)
+    compiled = compile_times.since_mark()
+    compile_at_evals.append({"env_steps": step, "wall_s": float(m["wall/elapsed_s"]),
+                             "compile_s_since_last_eval": compiled})
     parts = [f"step {step:>10,}/{cfg.num_timesteps:,}",
              f"{m['wall/sps']:>8,.0f} steps/s",
-             f"t {m['wall/elapsed_s']:6.1f}s"]
+             f"t {m['wall/elapsed_s']:6.1f}s (XLA compile +{compiled:.1f}s)"]
     if "training/sps" in m:
       parts.append(f"train {m['training/sps']:,.0f} steps/s")
     if success is not None:
@@ -115,11 +123,18 @@ def run_train(args: SacBraxArgs, t_launch: float, command: str = "") -> dict[str
   _log(f"device {_device()} | num_envs {cfg.num_envs} | {cfg.num_timesteps:,} steps | "
        f"batch {cfg.batch_size} x {cfg.grad_updates_per_step} updates/step "
        f"(replay ratio {replay_ratio(cfg):.1f}) | out {out}")
+  if args.compile_cache:
+    _log(f"XLA compile cache {enable_compile_cache(args.compile_cache)} "
+         "(--compile-cache None: off)")
   writer = SummaryWriter(str(out / "tb"))
   try:
     env = make_env(cfg.episode_length)
-    result = train(cfg, env=env, progress_fn=_progress_printer(cfg, writer), t_launch=t_launch)
+    compile_at_evals: list[dict[str, float]] = []
+    with CompileTimes() as compile_times:
+      result = train(cfg, env=env, t_launch=t_launch,
+                     progress_fn=_progress_printer(cfg, writer, compile_times, compile_at_evals))
     train_wall = time.time() - t_launch
+    _log(f"training's {compile_times.line()}")
     teacher = make_teacher(result.policy_params, result.normalizer, _network_spec(env, cfg), cfg)
     t = time.time()
     final = evaluate_teacher(teacher, env, cfg.num_eval_envs, seed=args.eval_seed)
@@ -137,6 +152,7 @@ def run_train(args: SacBraxArgs, t_launch: float, command: str = "") -> dict[str
       "train_wall_s": train_wall,
       "final_eval_wall_s": eval_wall,
       "time_to_success": result.time_to_success,
+      "train_compile": {**compile_times.summary(), "at_evals": compile_at_evals},
       "success_threshold": cfg.success_threshold,
       "evals": [{k: e[k] for k in ("env_steps", "wall/elapsed_s", EVAL_SUCCESS_KEY) if k in e}
                 for e in result.evals],

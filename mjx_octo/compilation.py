@@ -1,0 +1,105 @@
+"""XLA compile time: where a launch's seconds go, and a persistent cache to skip them.
+
+On the GPU a short run is compile-bound (the SAC teacher spends ~50 of its ~60 s to
+success compiling), so the entry points report compile seconds per program and can
+keep compiled programs on disk for the next launch.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.monitoring
+
+# JAX's own event names (jax._src.dispatch); backend compile is the XLA part, the
+# other two are tracing to a jaxpr and lowering it to StableHLO.
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+LOWER_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+_PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: "lower"}
+
+
+def enable_compile_cache(path: str) -> Path:
+  """Persistent XLA cache: a rerun (or a resume) skips the compiles it has seen."""
+  cache = Path(path).expanduser()
+  jax.config.update("jax_compilation_cache_dir", str(cache))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  return cache
+
+
+class CompileTimes:
+  """Seconds JAX spends tracing, lowering and XLA-compiling, per function name.
+
+  Use as a context manager around the code to measure; listeners are removed on exit.
+  A persistent-cache hit still counts as a program, its "compile" seconds being the
+  read back; ``cache_hits`` says how many were. (JAX's own compile-time-saved figure
+  is not used: on CPU it comes out negative.)
+  """
+
+  def __init__(self) -> None:
+    self._lock = threading.Lock()
+    self.seconds: dict[str, collections.Counter] = {p: collections.Counter() for p in
+                                                    _PHASES.values()}
+    self.programs = 0
+    self.cache_hits = 0
+    self._marked = 0.0
+
+  def _count(self, event: str, **kwargs: Any) -> None:
+    if event == CACHE_HIT_EVENT:
+      with self._lock:
+        self.cache_hits += 1
+
+  def _listen(self, event: str, duration: float, **kwargs: Any) -> None:
+    phase = _PHASES.get(event)
+    if phase is None:
+      return
+    name = str(kwargs.get("fun_name", "?"))
+    with self._lock:
+      self.seconds[phase][name] += float(duration)
+      if phase == "compile":
+        self.programs += 1
+
+  def __enter__(self) -> "CompileTimes":
+    jax.monitoring.register_event_duration_secs_listener(self._listen)
+    jax.monitoring.register_event_listener(self._count)
+    return self
+
+  def __exit__(self, *exc: Any) -> None:
+    jax.monitoring.unregister_event_duration_listener(self._listen)
+    jax.monitoring.unregister_event_listener(self._count)
+
+  def total(self, phase: str = "compile") -> float:
+    return float(sum(self.seconds[phase].values()))
+
+  def since_mark(self) -> float:
+    """Compile seconds since the last call: what a phase of a run (say, up to an eval) cost.
+    Needed because pmap'd programs (brax's prefill and training epoch) all report one
+    name, ``jit(_fun)``, on JAX 0.10+."""
+    total = self.total("compile")
+    delta, self._marked = total - self._marked, total
+    return delta
+
+  def top(self, n: int = 4) -> list[tuple[str, float]]:
+    """The n functions with the most XLA compile seconds, largest first."""
+    return [(k, float(v)) for k, v in self.seconds["compile"].most_common(n)]
+
+  def summary(self) -> dict[str, Any]:
+    return {"backend_compile_s": self.total("compile"), "trace_s": self.total("trace"),
+            "lower_s": self.total("lower"), "programs_compiled": self.programs,
+            "cache_hits": self.cache_hits,
+            "compile_s_by_function": dict(sorted(
+                ((k, round(float(v), 3)) for k, v in self.seconds["compile"].items()),
+                key=lambda kv: -kv[1]))}
+
+  def line(self) -> str:
+    """One log line, 'XLA compile <s> s in <n> programs (<largest by name>); trace <s> s, lower <s> s'."""
+    top = ", ".join(f"{k} {v:.1f}" for k, v in self.top())
+    hits = f", {self.cache_hits} read from the cache" if self.cache_hits else ""
+    return (f"XLA compile {self.total('compile'):.1f} s in {self.programs} programs{hits} "
+            f"({top}); trace {self.total('trace'):.1f} s, lower {self.total('lower'):.1f} s")
