@@ -457,9 +457,13 @@ def bench_train(ctx: PresetCtx, v: Variant, args: argparse.Namespace) -> dict:
   if xla_flops:
     res.update(mfu_xla=xla_flops / step_s / peak,
                xla_over_analytic=xla_flops / flops if flops else None)
-  if args.profile_dir:
-    res["profile"] = profile_steps(compiled, state, batch, args,
-                                   Path(args.profile_dir) / _slug(f"{ctx.name}_{v.label}"))
+  if args.profile_dir:  # a profiler failure (CUPTI rights, say) must not cost the row
+    try:
+      res["profile"] = profile_steps(compiled, state, batch, args,
+                                     Path(args.profile_dir) / _slug(f"{ctx.name}_{v.label}"))
+    except Exception as e:  # noqa: BLE001
+      res["profile"] = {"error": _first_line(e)}
+      log(f"profile failed: {_first_line(e)}")
   return res
 
 
@@ -683,6 +687,8 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
   for k, val in defaults.items():
     if getattr(args, k) is None:
       setattr(args, k, val)
+  if args.profile_steps < 1:
+    p.error(f"--profile-steps {args.profile_steps}: need at least 1")
   args.presets = [s.strip() for s in args.presets.split(",") if s.strip()]
   args.train_batches = [int(s) for s in str(args.train_batches).split(",") if s.strip()]
   return args

@@ -15,7 +15,12 @@ stage_env() { stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16
   --out "$R/bench_env.json"; }
 stage_render() { stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 \
   --out "$R/bench_render.json"; }
-stage_sac() { stage sac 120 python3 -m train.sac_brax --preset sac_default --out "$R/sac"; }
+# SAC's persistent compile cache: fresh each call, so its time to success is a cold launch's
+# (a warm, reused machine would otherwise keep ~/.cache/mjx_octo/jax); outside R, not packed
+XLA_CACHE=/tmp/xla_cache_$PACK
+rm -rf "$XLA_CACHE"
+stage_sac() { stage sac 120 python3 -m train.sac_brax --preset sac_default \
+  --compile-cache "$XLA_CACHE" --out "$R/sac"; }
 stage_ft_bench() {  # stage_ft_bench SECONDS PRESETS: finetune steps/s at batch 16
   stage ft_bench "$1" python3 bench/bench_finetune.py --presets "$2" --batch-sizes 16 \
     --steps 200 --steps-per-call 10 --out "$R/bench_ft.json"; }

@@ -3,24 +3,25 @@
 # 10K-episode one (issue 3); the octo-base train step at batch 256 and its MFU (issue 4); the
 # SAC teacher's launch-to-success split into XLA compile per phase, cold and with a warm
 # persistent cache, and with GPU autotuning off (issue 2); octo-small/tiny finetune steps/s
-# (issue 5); and, with a profile of each train step, whether they are launch-bound or
-# compute-bound. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
+# (issue 5); and, from a profile of bench_octo's train steps (batch 256 and 16), whether
+# they are launch-bound or compute-bound. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
-CACHE=$R/xla_cache  # fresh each call: the first SAC launch is cold, the second warm
-stage sac 110 python3 -m train.sac_brax --preset sac_default --compile-cache $CACHE --out $R/sac
+stage_sac  # cold: its cache ($XLA_CACHE, bench/gpu_lib.sh) starts empty each call
 stage demos 90 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 300 \
   --e2e-episodes 300 --gl-backend egl --out $R/bench_demos.json
 # profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
 stage octo_b256 130 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
   --time-budget-s 100 --profile-dir /tmp/octo_profile --out $R/bench_octo_b256.json
-stage sac_warm 80 python3 -m train.sac_brax --preset sac_default --compile-cache $CACHE \
-  --out $R/sac_warm
+stage sac_warm 80 python3 -m train.sac_brax --preset sac_default --compile-cache $XLA_CACHE \
+  --out $R/sac_warm  # the second launch: the programs the first one wrote
+rm -rf "$XLA_CACHE.noautotune"  # cold again, like the first launch, but without autotuning
 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" stage sac_noautotune 90 \
-  python3 -m train.sac_brax --preset sac_default --compile-cache None --out $R/sac_noautotune
+  python3 -m train.sac_brax --preset sac_default --compile-cache "$XLA_CACHE.noautotune" \
+  --out $R/sac_noautotune
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
 stage_ft_bench 130 octo_small,octo_tiny

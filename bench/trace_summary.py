@@ -41,14 +41,24 @@ def _names(events: list[dict]) -> tuple[dict, dict]:
   return procs, threads
 
 
+# Lines the profiler derives from the kernels (a module or op spans many of them): counting
+# them as lanes would double the time and make every step look fully busy.
+DERIVED_LINES = ("XLA Modules", "XLA Ops", "XLA TraceMe", "Framework", "Source code", "Steps",
+                 "TensorFlow", "Launch Stats", "Memory")
+
+
 def _kernel_lanes(procs: dict, threads: dict) -> tuple[str, set]:
   """The (pid, tid) lanes whose events are device work, and what they are."""
   gpu = {pid for pid, n in procs.items() if n.startswith("/device:GPU")}
-  streams = {k for k, n in threads.items() if k[0] in gpu and n.startswith("Stream")}
-  if streams:
-    return "gpu streams", streams
   if gpu:
-    return "gpu", {k for k in threads if k[0] in gpu}
+    lanes = {k for k, n in threads.items() if k[0] in gpu and n.startswith("Stream")}
+    if lanes:
+      return "gpu streams", lanes
+    lanes = {k for k, n in threads.items() if k[0] in gpu and not n.startswith(DERIVED_LINES)}
+    if not lanes:
+      names = sorted(n for k, n in threads.items() if k[0] in gpu)
+      raise ValueError(f"GPU trace with no kernel lanes (its lines: {', '.join(names)})")
+    return "gpu lines", lanes
   return "cpu xla threads", {k for k, n in threads.items() if n.startswith("tf_XLA")}
 
 
@@ -70,7 +80,8 @@ def group_name(name: str) -> str:
 def summarize(trace: str | Path, top: int = 12) -> dict[str, Any]:
   trace = Path(trace)
   path = find_trace(trace) if trace.is_dir() else trace
-  doc = json.load(gzip.open(path))
+  with gzip.open(path, "rt") as f:
+    doc = json.load(f)
   events = doc["traceEvents"] if isinstance(doc, dict) else doc
   procs, threads = _names(events)
   what, lanes = _kernel_lanes(procs, threads)
@@ -89,7 +100,8 @@ def summarize(trace: str | Path, top: int = 12) -> dict[str, Any]:
   kernels = [{"name": k, "total_ms": v[0] / 1e3, "count": int(v[1]),
               "share": v[0] / total_us if total_us else 0.0}
              for k, v in sorted(by_name.items(), key=lambda kv: -kv[1][0])[:top]]
-  return {"trace": str(path), "lanes": what, "num_lanes": len(lanes), "events": len(work),
+  return {"trace": str(path), "lanes": what, "num_lanes": len(lanes),
+          "lane_names": sorted(threads.get(k, "?") for k in lanes), "events": len(work),
           "span_ms": span_us / 1e3, "busy_ms": busy_us / 1e3,
           "busy_fraction": busy_us / span_us if span_us else 0.0, "kernels": kernels}
 

@@ -1,8 +1,8 @@
 """XLA compile time: where a launch's seconds go, and a persistent cache to skip them.
 
-On the GPU a short run is compile-bound (the SAC teacher spends ~50 of its ~60 s to
-success compiling), so the entry points report compile seconds per program and can
-keep compiled programs on disk for the next launch.
+On the GPU a short run is compile-bound: most of the SAC teacher's ~60 s to success is
+launch, compiles and evals (docs/TEACHER.md). So the entry points report compile seconds
+per phase of a run and can keep compiled programs on disk for the next launch.
 """
 
 from __future__ import annotations
@@ -25,11 +25,18 @@ _PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: 
 
 
 def enable_compile_cache(path: str) -> Path:
-  """Persistent XLA cache: a rerun (or a resume) skips the compiles it has seen."""
+  """Persistent XLA cache: a rerun (or a resume) skips the compiles it has seen.
+
+  Only programs that took at least 1 s to compile are written. JAX binds its disk cache at
+  the first compile after a directory is set, so a new directory also resets that binding;
+  otherwise a second run in the same process would keep writing to the first directory.
+  """
   cache = Path(path).expanduser()
-  jax.config.update("jax_compilation_cache_dir", str(cache))
+  if jax.config.jax_compilation_cache_dir != str(cache):
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    from jax.experimental.compilation_cache import compilation_cache
+    compilation_cache.reset_cache()
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
   return cache
 
 
@@ -39,16 +46,19 @@ class CompileTimes:
   Use as a context manager around the code to measure; listeners are removed on exit.
   A persistent-cache hit still counts as a program, its "compile" seconds being the
   read back; ``cache_hits`` says how many were. (JAX's own compile-time-saved figure
-  is not used: on CPU it comes out negative.)
+  is not used: on CPU it comes out negative.) ``mark`` splits a run into phases, needed
+  because pmap'd programs (brax's prefill and training epoch) all report one name,
+  ``jit(_fun)``, on JAX 0.10+.
   """
 
   def __init__(self) -> None:
-    self._lock = threading.Lock()
+    self._lock = threading.Lock()  # JAX may compile on any thread
     self.seconds: dict[str, collections.Counter] = {p: collections.Counter() for p in
                                                     _PHASES.values()}
     self.programs = 0
     self.cache_hits = 0
-    self._marked = 0.0
+    self.marks: list[dict[str, Any]] = []
+    self._at_mark = {p: 0.0 for p in _PHASES.values()}
 
   def _count(self, event: str, **kwargs: Any) -> None:
     if event == CACHE_HIT_EVENT:
@@ -75,27 +85,30 @@ class CompileTimes:
     jax.monitoring.unregister_event_listener(self._count)
 
   def total(self, phase: str = "compile") -> float:
-    return float(sum(self.seconds[phase].values()))
+    with self._lock:
+      return float(sum(self.seconds[phase].values()))
 
-  def since_mark(self) -> float:
-    """Compile seconds since the last call: what a phase of a run (say, up to an eval) cost.
-    Needed because pmap'd programs (brax's prefill and training epoch) all report one
-    name, ``jit(_fun)``, on JAX 0.10+."""
-    total = self.total("compile")
-    delta, self._marked = total - self._marked, total
-    return delta
+  def mark(self, **labels: Any) -> dict[str, Any]:
+    """Close a phase: its compile, trace and lower seconds since the last mark, with labels."""
+    now = {p: self.total(p) for p in _PHASES.values()}
+    record = {**labels, **{f"{p}_s": now[p] - self._at_mark[p] for p in now}}
+    self._at_mark = now
+    self.marks.append(record)
+    return record
 
   def top(self, n: int = 4) -> list[tuple[str, float]]:
     """The n functions with the most XLA compile seconds, largest first."""
-    return [(k, float(v)) for k, v in self.seconds["compile"].most_common(n)]
+    with self._lock:
+      return [(k, float(v)) for k, v in self.seconds["compile"].most_common(n)]
 
   def summary(self) -> dict[str, Any]:
+    with self._lock:
+      by_function = dict(sorted(((k, round(float(v), 3)) for k, v in
+                                 self.seconds["compile"].items()), key=lambda kv: -kv[1]))
     return {"backend_compile_s": self.total("compile"), "trace_s": self.total("trace"),
             "lower_s": self.total("lower"), "programs_compiled": self.programs,
-            "cache_hits": self.cache_hits,
-            "compile_s_by_function": dict(sorted(
-                ((k, round(float(v), 3)) for k, v in self.seconds["compile"].items()),
-                key=lambda kv: -kv[1]))}
+            "cache_hits": self.cache_hits, "compile_s_by_function": by_function,
+            "phases": list(self.marks)}
 
   def line(self) -> str:
     """One log line, 'XLA compile <s> s in <n> programs (<largest by name>); trace <s> s, lower <s> s'."""

@@ -60,9 +60,11 @@ def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
   # --profile-dir: the traced steps' busy fraction and kernels (XLA's CPU threads here)
   prof = train["profile"]
   assert prof["steps"] == 2 and prof["lanes"] == "cpu xla threads" and prof["events"] > 0
-  assert 0 < prof["busy_ms"] <= prof["span_ms"] and 0 < prof["busy_fraction"] <= 1
-  assert prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
-  assert sum(k["share"] for k in prof["kernels"]) <= 1 + 1e-9
+  assert 0 < prof["busy_fraction"] <= 1 and prof["lane_names"]
+  top = prof["kernels"][0]
+  assert 0 < top["total_ms"] <= prof["busy_ms"] * prof["num_lanes"] and top["count"] >= 1
+  # 2 traced steps take about 2 timed steps (the same compiled program)
+  assert 0.2 * train["step_ms"] < prof["span_ms"] / 2 < 20 * train["step_ms"], (prof, train)
   assert Path(prof["trace"]).is_relative_to(tmp_path / "prof")
 
   checks = rows["loss_check"]["checks"]

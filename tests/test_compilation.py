@@ -32,16 +32,18 @@ def test_compile_times_name_each_program_and_stop_on_exit():
   assert ct.programs == 1
 
 
-def test_since_mark_splits_a_run_into_phases():
+def test_mark_splits_a_run_into_phases():
   x = jnp.ones((4,))
   with CompileTimes() as ct:
     jax.jit(lambda y: jnp.exp(y))(x).block_until_ready()
-    first = ct.since_mark()
-    assert ct.since_mark() == 0.0  # nothing compiled in between
+    first = ct.mark(step=1)
+    assert ct.mark(step=2)["compile_s"] == 0.0  # nothing compiled in between
     jax.jit(lambda y: jnp.log1p(y))(x).block_until_ready()
-    second = ct.since_mark()
-  assert first > 0 and second > 0
-  assert first + second == pytest.approx(ct.total("compile"))
+    third = ct.mark(step=3)
+  assert first["step"] == 1 and first["compile_s"] > 0 and first["trace_s"] > 0
+  assert third["compile_s"] > 0 and third["lower_s"] > 0
+  assert first["compile_s"] + third["compile_s"] == pytest.approx(ct.total("compile"))
+  assert [m["step"] for m in ct.summary()["phases"]] == [1, 2, 3]
 
 
 PROBE = textwrap.dedent("""
@@ -66,3 +68,30 @@ def test_second_launch_hits_the_persistent_cache(tmp_path):
   assert run() == ["1", "0"]  # cold: compiled and written
   assert any(p.name.startswith("jit_unrolled") for p in (tmp_path / "xla").iterdir())
   assert run() == ["1", "1"]  # warm: the same program, read back
+
+
+SWITCH = textwrap.dedent("""
+    import sys, jax, jax.numpy as jnp
+    from pathlib import Path
+    from mjx_octo.compilation import enable_compile_cache
+    def unrolled(x, n):
+      for i in range(n):
+        x = jnp.tanh(x * 1.01 + i)
+      return x
+    x = jnp.ones((64,))
+    for d, n in ((sys.argv[1], 200), (sys.argv[2], 201)):
+      enable_compile_cache(d)
+      jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+      jax.jit(unrolled, static_argnums=1)(x, n).block_until_ready()
+    print(*[len([p for p in Path(d).iterdir() if p.name.startswith("jit_unrolled")])
+            for d in sys.argv[1:]])
+""")
+
+
+def test_a_second_cache_dir_in_one_process_takes_effect(tmp_path):
+  """JAX binds its disk cache once; a run after another (sac, then octo_ft) must not
+  keep writing into the first run's directory."""
+  a, b = tmp_path / "a", tmp_path / "b"
+  out = subprocess.run([sys.executable, "-c", SWITCH, str(a), str(b)], capture_output=True,
+                       text=True, check=True).stdout.split()
+  assert out == ["1", "1"]

@@ -219,9 +219,10 @@ def test_tiny_sac_run_trains_saves_loads_evaluates(tmp_path, capsys):
   compiled = summary["train_compile"]
   assert compiled["cache_hits"] == 0 and compiled["backend_compile_s"] > 0
   assert "jit(generate_eval_unroll)" in compiled["compile_s_by_function"]  # brax's evaluator
-  at_evals = compiled["at_evals"]  # --num-evals 1: brax skips the step-0 eval
-  assert len(at_evals) == 1 and at_evals[0]["env_steps"] == summary["env_steps"], at_evals
-  assert 0 < at_evals[0]["compile_s_since_last_eval"] <= compiled["backend_compile_s"]
+  phases = compiled["phases"]  # one per eval; --num-evals 1: brax skips the step-0 eval
+  assert len(phases) == 1 and phases[0]["env_steps"] == summary["env_steps"], phases
+  assert 0 < phases[0]["compile_s"] <= compiled["backend_compile_s"]
+  assert 0 < phases[0]["trace_s"] <= compiled["trace_s"]
   assert "(XLA compile +" in printed
   assert list((tmp_path / "xla").iterdir())  # --compile-cache took effect
 

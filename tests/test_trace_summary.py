@@ -78,3 +78,25 @@ def test_group_name_drops_only_numeric_suffixes():
   assert ts.group_name("fusion.12") == ts.group_name("fusion_3") == "fusion"
   assert ts.group_name("loop_add_fusion.1.2") == "loop_add_fusion"
   assert ts.group_name("sm90_xmma_gemm_bf16bf16") == "sm90_xmma_gemm_bf16bf16"
+
+
+def test_unnamed_streams_fall_back_to_kernel_lines_not_derived_ones(tmp_path):
+  ts = _load()
+  events = [_meta("process_name", 2, "/device:GPU:0"), _meta("thread_name", 2, "Compute", 20),
+            _meta("thread_name", 2, "XLA Modules", 21), _meta("thread_name", 2, "XLA Ops", 22),
+            _x(2, 21, 0, 1000, "jit_step"),  # the module spans the whole step
+            _x(2, 22, 0, 400, "fusion.1"),
+            _x(2, 20, 0, 400, "fusion.1"), _x(2, 20, 600, 200, "gemm")]
+  path = tmp_path / "perfetto_trace.json.gz"
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": events}, f)
+  s = ts.summarize(path)
+  assert s["lanes"] == "gpu lines" and s["lane_names"] == ["Compute"]
+  assert s["busy_fraction"] == pytest.approx(0.75)  # not 1.0, as the module line would give
+  assert {k["name"] for k in s["kernels"]} == {"fusion", "gemm"}
+
+  only_derived = [e for e in events if e.get("tid") != 20]
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": only_derived}, f)
+  with pytest.raises(ValueError, match="no kernel lanes.*XLA Modules"):
+    ts.summarize(path)

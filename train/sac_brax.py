@@ -47,7 +47,8 @@ class SacBraxArgs(SacConfig):
   """Key of the final / --eval-only evaluation (targets and action noise)."""
   compile_cache: str | None = "~/.cache/mjx_octo/jax"
   """Persistent XLA cache dir shared with train.octo_ft (None: off). A warm cache
-  shortens the next launch; the summary records the seconds it saved."""
+  shortens the next launch; train_summary.json's train_compile.cache_hits counts the
+  programs read back."""
 
 
 def _log(msg: str) -> None:
@@ -59,16 +60,13 @@ def _device() -> str:
   return f"{d.platform}:{getattr(d, 'device_kind', '?')} x{jax.device_count()}"
 
 
-def _progress_printer(cfg: SacConfig, writer: Any, compile_times: CompileTimes,
-                      compile_at_evals: list[dict[str, float]]):
+def _progress_printer(cfg: SacConfig, writer: Any, compile_times: CompileTimes):
   def progress(step: int, m: Mapping[str, float]) -> None:
     success = m.get(EVAL_SUCCESS_KEY)
-    compiled = compile_times.since_mark()
-    compile_at_evals.append({"env_steps": step, "wall_s": float(m["wall/elapsed_s"]),
-                             "compile_s_since_last_eval": compiled})
+    phase = compile_times.mark(env_steps=step, wall_s=float(m["wall/elapsed_s"]))
     parts = [f"step {step:>10,}/{cfg.num_timesteps:,}",
              f"{m['wall/sps']:>8,.0f} steps/s",
-             f"t {m['wall/elapsed_s']:6.1f}s (XLA compile +{compiled:.1f}s)"]
+             f"t {m['wall/elapsed_s']:6.1f}s (XLA compile +{phase['compile_s']:.1f}s)"]
     if "training/sps" in m:
       parts.append(f"train {m['training/sps']:,.0f} steps/s")
     if success is not None:
@@ -129,10 +127,9 @@ def run_train(args: SacBraxArgs, t_launch: float, command: str = "") -> dict[str
   writer = SummaryWriter(str(out / "tb"))
   try:
     env = make_env(cfg.episode_length)
-    compile_at_evals: list[dict[str, float]] = []
     with CompileTimes() as compile_times:
       result = train(cfg, env=env, t_launch=t_launch,
-                     progress_fn=_progress_printer(cfg, writer, compile_times, compile_at_evals))
+                     progress_fn=_progress_printer(cfg, writer, compile_times))
     train_wall = time.time() - t_launch
     _log(f"training's {compile_times.line()}")
     teacher = make_teacher(result.policy_params, result.normalizer, _network_spec(env, cfg), cfg)
@@ -152,7 +149,7 @@ def run_train(args: SacBraxArgs, t_launch: float, command: str = "") -> dict[str
       "train_wall_s": train_wall,
       "final_eval_wall_s": eval_wall,
       "time_to_success": result.time_to_success,
-      "train_compile": {**compile_times.summary(), "at_evals": compile_at_evals},
+      "train_compile": compile_times.summary(),
       "success_threshold": cfg.success_threshold,
       "evals": [{k: e[k] for k in ("env_steps", "wall/elapsed_s", EVAL_SUCCESS_KEY) if k in e}
                 for e in result.evals],
