@@ -19,8 +19,10 @@ stage_render() { stage render 45 python3 bench/bench_render.py --backend egl --w
 # (a warm, reused machine would otherwise keep ~/.cache/mjx_octo/jax); outside R, not packed
 XLA_CACHE=/tmp/xla_cache_$PACK
 rm -rf "$XLA_CACHE"
-stage_sac() { stage sac 120 python3 -m train.sac_brax --preset sac_default \
-  --compile-cache "$XLA_CACHE" --out "$R/sac"; }
+stage_sac() {  # stage_sac [NAME [SECONDS [CACHE]]]: the default teacher, out in R/NAME
+  local name=${1:-sac} secs=${2:-120} cache=${3:-$XLA_CACHE}
+  stage "$name" "$secs" python3 -m train.sac_brax --preset sac_default \
+    --compile-cache "$cache" --out "$R/$name"; }
 stage_ft_bench() {  # stage_ft_bench SECONDS PRESETS: finetune steps/s at batch 16
   stage ft_bench "$1" python3 bench/bench_finetune.py --presets "$2" --batch-sizes 16 \
     --steps 200 --steps-per-call 10 --out "$R/bench_ft.json"; }

@@ -16,12 +16,10 @@ stage demos 90 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 300 \
 # profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
 stage octo_b256 130 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
   --time-budget-s 100 --profile-dir /tmp/octo_profile --out $R/bench_octo_b256.json
-stage sac_warm 80 python3 -m train.sac_brax --preset sac_default --compile-cache $XLA_CACHE \
-  --out $R/sac_warm  # the second launch: the programs the first one wrote
+stage_sac sac_warm 80  # the second launch: the programs the first one wrote
 rm -rf "$XLA_CACHE.noautotune"  # cold again, like the first launch, but without autotuning
-XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" stage sac_noautotune 90 \
-  python3 -m train.sac_brax --preset sac_default --compile-cache "$XLA_CACHE.noautotune" \
-  --out $R/sac_noautotune
+XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" stage_sac sac_noautotune 90 \
+  "$XLA_CACHE.noautotune"
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
 stage_ft_bench 130 octo_small,octo_tiny

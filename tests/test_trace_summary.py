@@ -3,22 +3,11 @@
 from __future__ import annotations
 
 import gzip
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load():
-  spec = importlib.util.spec_from_file_location("trace_summary", REPO / "bench" / "trace_summary.py")
-  mod = importlib.util.module_from_spec(spec)
-  sys.modules[spec.name] = mod
-  spec.loader.exec_module(mod)
-  return mod
+from test_bench_octo_smoke import load_bench
 
 
 def _meta(kind, pid, name, tid=None):
@@ -45,7 +34,7 @@ def write_trace(path: Path) -> Path:
 
 
 def test_busy_fraction_and_kernels_of_the_device_streams(tmp_path):
-  ts = _load()
+  ts = load_bench("trace_summary")
   write_trace(tmp_path / "plugins" / "profile" / "run" / "perfetto_trace.json.gz")
   s = ts.summarize(tmp_path)
   assert s["lanes"] == "gpu streams" and s["num_lanes"] == 2 and s["events"] == 4
@@ -62,7 +51,7 @@ def test_busy_fraction_and_kernels_of_the_device_streams(tmp_path):
 
 
 def test_missing_or_empty_traces_name_the_path(tmp_path):
-  ts = _load()
+  ts = load_bench("trace_summary")
   with pytest.raises(FileNotFoundError, match=str(tmp_path)):
     ts.summarize(tmp_path)
   path = tmp_path / "t" / "perfetto_trace.json.gz"
@@ -74,14 +63,14 @@ def test_missing_or_empty_traces_name_the_path(tmp_path):
 
 
 def test_group_name_drops_only_numeric_suffixes():
-  ts = _load()
+  ts = load_bench("trace_summary")
   assert ts.group_name("fusion.12") == ts.group_name("fusion_3") == "fusion"
   assert ts.group_name("loop_add_fusion.1.2") == "loop_add_fusion"
   assert ts.group_name("sm90_xmma_gemm_bf16bf16") == "sm90_xmma_gemm_bf16bf16"
 
 
 def test_unnamed_streams_fall_back_to_kernel_lines_not_derived_ones(tmp_path):
-  ts = _load()
+  ts = load_bench("trace_summary")
   events = [_meta("process_name", 2, "/device:GPU:0"), _meta("thread_name", 2, "Compute", 20),
             _meta("thread_name", 2, "XLA Modules", 21), _meta("thread_name", 2, "XLA Ops", 22),
             _x(2, 21, 0, 1000, "jit_step"),  # the module spans the whole step
