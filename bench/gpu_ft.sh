@@ -3,7 +3,9 @@
 # beside the teacher; also the env throughput and the demo dataset's end-to-end time (issues
 # 2/3). bench/gpu_all.sh has the rest.
 # Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
-# Usage on the device:  source bench/device_env.sh && FT_SECS=240 bash bench/gpu_ft.sh
+# Usage on the device:  source bench/device_env.sh && FT_SECS=130 bash bench/gpu_ft.sh
+# (DEADLINE 570 holds the demos, FT_SECS + 150 s of finetuning and the first eval; FT_SECS=220
+# on 2026-12-20 ran the stage out at 310 s, before the eval, docs/device_runs/2026-12-20_h200_gpu_ft)
 # FT_MODEL (octo_small) and FT_SECS (training seconds, --time-limit-s) scale it to the lease;
 # DEMO_EPISODES (300, the seed's count) sets the demos: this teacher's episodes are ~3 frames, so
 # 300 episodes are ~900 frames, and on CPU 10x the episodes lifted octo_cpu from 12% to 58%.
@@ -18,21 +20,21 @@ stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher 
 stage val_demos 40 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --num-episodes 100 --seed 7919 --out $R/val --gl-backend egl --no-progress
 VAL=(); [ -f $R/val/meta.json ] && VAL=(--val-dataset $R/val)
-stage ft $(( ${FT_SECS:-240} + 90 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
-  --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-240} --steps-per-call 50 \
+stage ft $(( ${FT_SECS:-130} + 150 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
+  --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-130} --steps-per-call 50 \
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft "${VAL[@]}"
-stage eval_octo 120 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
+stage eval_octo 240 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
 stage_env
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
-stage eval_octo_more 180 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2,3} \
+stage eval_octo_more 330 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2,3} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_octo_more \
   --name "Octo finetuned"
-stage eval_official 60 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
+stage eval_official 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
   --out $R/eval_octo_official --name "Octo finetuned (official sampler)"
-stage eval_k16 90 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
+stage eval_k16 180 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
   --out $R/eval_octo_k16 --name "Octo finetuned (mean of 16 samples)"
 stage_octo_base 100 70

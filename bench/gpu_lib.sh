@@ -11,7 +11,7 @@ pack() {
     --exclude=checkpoints --exclude=export --exclude=model . 2>/dev/null
 }
 # Stages that more than one script runs.
-stage_env() { stage env 45 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 \
+stage_env() { stage env 60 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 \
   --out "$R/bench_env.json"; }
 stage_render() { stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 \
   --out "$R/bench_render.json"; }
