@@ -225,7 +225,7 @@ def micro_model(path: Path) -> Path:
 @pytest.mark.slow
 def test_cpu_smoke_end_to_end(tmp_path, tmp_path_factory, capsys):
   """finding_cpu_smoke with the shipped teacher: demos once, two finetunes, two evals, the table."""
-  pytest.importorskip("mjx_octo.envs")
+  pytest.importorskip("mjx_octo.envs.franka_reach")
   assert F.SHIPPED_TEACHER.exists()
   cache = tmp_path_factory.getbasetemp() / "ft_xla"  # shared with test_finetune_e2e
   argv = ["--preset", "finding_cpu_smoke", "--out", str(tmp_path / "exp"), "--no-progress",

@@ -149,7 +149,7 @@ def test_policy_num_samples_averages_denoised_chunks():
 
 @pytest.mark.slow
 def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
-  pytest.importorskip("mjx_octo.envs")
+  pytest.importorskip("mjx_octo.envs.franka_reach")
   from test_dataset import random_teacher
   from mjx_octo.compilation import enable_compile_cache
   from train import octo_ft

@@ -134,3 +134,46 @@ def test_egl_workers_render_the_osmesa_pixels(pool, model):
   assert (green_pixels(egl_o) > 20).all()
   np.testing.assert_array_equal(egl_o, ref_o)
   np.testing.assert_array_equal(egl_w, ref_w)
+
+
+NO_SIM_CHILD = r"""
+import importlib.abc, sys
+class Block(importlib.abc.MetaPathFinder):
+  def find_spec(self, name, path, target=None):
+    if name.split(".")[0] in ("brax", "warp", "mujoco_warp") or name.startswith("mujoco.mjx"):
+      raise ImportError(f"blocked {name}")
+sys.meta_path.insert(0, Block())
+import mjx_octo.envs as envs
+from render import BatchRenderer
+with BatchRenderer(num_workers=1) as r:
+  over, wrist = r.render([envs.HOME_QPOS], [[0.5, 0.0, 0.5]])
+print("RENDERED", over.shape, wrist.shape, int(over.max()))
+try:
+  envs.FrankaReach
+except ImportError as e:
+  print("ENV-NEEDS:", e)
+"""
+
+
+def test_renderer_loads_without_brax_or_mjx():
+  """A render-only host (the OSMesa device call carries mujoco alone) renders the Panda; only
+  the env itself needs brax and mujoco-mjx."""
+  import os
+  import subprocess
+  import sys
+  from pathlib import Path
+
+  import mjx_octo.envs as envs
+  from mjx_octo.envs import franka_reach
+
+  assert envs.FrankaReach is franka_reach.FrankaReach and "FrankaReach" in dir(envs)
+  with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
+    envs.NoSuchName
+  repo = Path(__file__).resolve().parents[1]
+  proc = subprocess.run([sys.executable, "-c", NO_SIM_CHILD], cwd=repo, capture_output=True,
+                        text=True, timeout=300,
+                        env={**os.environ, "PYTHONPATH": str(repo), "JAX_PLATFORMS": "cpu"})
+  log = proc.stdout + proc.stderr
+  assert proc.returncode == 0, log
+  assert "RENDERED (1, 256, 256, 3) (1, 128, 128, 3)" in log, log
+  assert "ENV-NEEDS: blocked" in log, log
