@@ -35,6 +35,7 @@ class BenchRenderConfig:
   repeats: int = 2  # timed calls per setting; the best is reported
   model: str | None = None  # MJCF path; None = the project's Panda (load_mj_model)
   offsamples: str = "model"  # MSAA samples to try, comma-separated ("model" = the MJCF's, e.g. "model,0")
+  readback: str = "sync"  # how frames leave GL, comma-separated: sync (mjr_readPixels) and/or pbo
   out: str | None = None  # JSON log path
 
 
@@ -47,13 +48,14 @@ def random_states(n: int, seed: int = 0):
 
 
 def bench_one(workers: int, frames: int, backend: str, shadows: bool, repeats: int,
-              model: str | None = None, offsamples: int | None = None) -> dict:
+              model: str | None = None, offsamples: int | None = None,
+              readback: str = "sync") -> dict:
   from render import BatchRenderer
 
   qpos, target = random_states(frames)
   t0 = time.perf_counter()
   with BatchRenderer(num_workers=workers, backend=backend, shadows=shadows, model_xml=model,
-                     offsamples=offsamples) as r:
+                     offsamples=offsamples, readback=readback) as r:
     start_s = time.perf_counter() - t0
     r.render(qpos[:workers], target[:workers])  # warm every context
     best = float("inf")
@@ -67,7 +69,7 @@ def bench_one(workers: int, frames: int, backend: str, shadows: bool, repeats: i
     small_ms = (time.perf_counter() - t0) / 20 * 1e3
   fps = frames / best
   return {"workers": workers, "backend": backend, "shadows": shadows, "offsamples": offsamples,
-          "frames": frames,
+          "readback": readback, "frames": frames,
           "seconds": best, "fps_total": fps, "fps_per_worker": fps / workers,
           "start_s": start_s, "small_batch_ms": small_ms, "capacity": r.capacity}
 
@@ -77,24 +79,32 @@ def main() -> list[dict]:
   counts = [int(x) for x in cfg.workers.split(",") if x]
   modes = {"off": [False], "on": [True], "both": [False, True]}[cfg.shadows]
   samples = [None if x == "model" else int(x) for x in cfg.offsamples.split(",") if x]
+  readbacks = [x for x in cfg.readback.split(",") if x]
+  from render.worker import READBACKS
+  bad = [x for x in readbacks if x not in READBACKS]
+  if bad or not readbacks:
+    raise SystemExit(f"bench_render: --readback {cfg.readback!r}: want a comma-separated subset "
+                     f"of {READBACKS}")
   rows = []
   for shadows in modes:
     for ms in samples:
       for w in counts:
-        row = bench_one(w, w * cfg.frames_per_worker, cfg.backend, shadows, cfg.repeats, cfg.model,
-                        ms)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        for rb in readbacks:  # side by side at each worker count
+          row = bench_one(w, w * cfg.frames_per_worker, cfg.backend, shadows, cfg.repeats,
+                          cfg.model, ms, rb)
+          rows.append(row)
+          print(json.dumps(row), flush=True)
   host = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()}
   if cfg.out:
     write_json(cfg.out, {"config": dataclasses.asdict(cfg), "host": host, "rows": rows})
   print(f"\nrenderer on {host['host']} ({host['cpus']} CPUs), one frame = overhead 256^2 + wrist 128^2")
-  print("| backend | shadows | MSAA | workers | frames/s total | frames/s per worker | start (s) | "
-        "batch of `workers` (ms) |")
-  print("|---|---|---|---|---|---|---|---|")
+  print("| backend | readback | shadows | MSAA | workers | frames/s total | frames/s per worker | "
+        "start (s) | batch of `workers` (ms) |")
+  print("|---|---|---|---|---|---|---|---|---|")
   for r in rows:
     ms = "model" if r["offsamples"] is None else r["offsamples"]
-    print(f"| {r['backend']} | {'on' if r['shadows'] else 'off'} | {ms} | {r['workers']} | "
+    print(f"| {r['backend']} | {r['readback']} | {'on' if r['shadows'] else 'off'} | {ms} | "
+          f"{r['workers']} | "
           f"{r['fps_total']:.1f} | {r['fps_per_worker']:.1f} | {r['start_s']:.2f} | "
           f"{r['small_batch_ms']:.1f} |")
   return rows

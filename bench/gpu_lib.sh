@@ -13,8 +13,8 @@ pack() {
 # Stages that more than one script runs.
 stage_env() { stage env 60 python3 bench/bench_env.py --batch-sizes 1024,4096,16384 --steps 200 \
   --out "$R/bench_env.json"; }
-stage_render() { stage render 45 python3 bench/bench_render.py --backend egl --workers 1,4,16 \
-  --out "$R/bench_render.json"; }
+stage_render() { stage render 60 python3 bench/bench_render.py --backend egl --workers 1,4,16 \
+  --readback sync,pbo --out "$R/bench_render.json"; }
 # SAC's persistent compile cache: fresh each call, so its time to success is a cold launch's
 # (a warm, reused machine would otherwise keep ~/.cache/mjx_octo/jax); outside R, not packed
 XLA_CACHE=/tmp/xla_cache_$PACK

@@ -7,12 +7,14 @@
 # they are launch-bound or compute-bound. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
 # Its first run (2026-12-20 05:01, DEADLINE=450, docs/device_runs/2026-12-20_h200_gpu_rest) got
 # all but the 10K-episode dataset's end-to-end time and the finetune steps/s, so those run first
-# now, then the batch-16 profile; the stages it measured follow as repeats.
+# now, after the renderer's two read-backs side by side (EGL did not scale with workers), then
+# the batch-16 profile; the stages it measured follow as repeats.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
+stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
 stage_ft_bench 130 octo_small,octo_tiny
@@ -32,5 +34,5 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in demos_10k ft_bench octo_b16 demos octo_b256; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
+for f in render demos_10k ft_bench octo_b16 demos octo_b256; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
   2>/dev/null | cut -c1-220; done

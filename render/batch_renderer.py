@@ -113,17 +113,21 @@ class BatchRenderer:
   ``mujoco.MjModel``, MJCF text, or a path; ``None`` loads the project's Panda.
   ``shadows=True`` turns on shadows and reflections (~16-18x slower on llvmpipe).
   ``offsamples`` overrides the model's multisample anti-aliasing (the Panda's default 4;
-  0 is ~2.5x faster on llvmpipe, with jagged edges). Docs: docs/DATASET.md.
+  0 is ~2.5x faster on llvmpipe, with jagged edges). ``readback="pbo"`` reads frames back
+  through pixel buffer objects, one map per batch instead of a GPU wait per image (same pixels;
+  ``bench/bench_render.py --readback sync,pbo`` compares them). Docs: docs/DATASET.md.
   """
 
   def __init__(self, num_workers: int | None = None, backend: str = "osmesa",
                model_xml: Any = None, overhead_size: int = 256, wrist_size: int = 128, *,
                shadows: bool = False, offsamples: int | None = None, max_chunk: int = 32,
                timeout_s: float = 300.0,
-               cameras: Sequence[str] = ("overhead", "wrist")):
+               cameras: Sequence[str] = ("overhead", "wrist"), readback: str = "sync"):
     if backend not in _worker.BACKENDS:
       raise ValueError(f"BatchRenderer: backend {backend!r} is not one of {_worker.BACKENDS} "
                        "(--gl-backend)")
+    if readback not in _worker.READBACKS:
+      raise ValueError(f"BatchRenderer: readback {readback!r} is not one of {_worker.READBACKS}")
     num_workers = default_num_workers() if num_workers is None else int(num_workers)
     if num_workers < 1:
       raise ValueError(f"BatchRenderer: num_workers must be >= 1, got {num_workers} (--num-workers)")
@@ -135,6 +139,7 @@ class BatchRenderer:
     self.shadows = shadows
     self.offsamples = offsamples
     self.timeout_s = timeout_s
+    self.readback = readback
     self.cameras = tuple(zip(cameras, (overhead_size, wrist_size)))
     model = _worker._load_model(model_xml)  # parse once here; workers get the pickled MjModel
     self.nq = int(model.nq)
@@ -171,7 +176,8 @@ class BatchRenderer:
         self._blocks.append(block)
         spec = _worker.WorkerSpec(model=model, cameras=self.cameras, shm_name=block.name,
                                   capacity=self.capacity, backend=self.backend,
-                                  shadows=self.shadows, offsamples=self.offsamples)
+                                  shadows=self.shadows, offsamples=self.offsamples,
+                                  readback=self.readback)
         parent, child = ctx.Pipe()
         p = ctx.Process(target=_worker.main, args=(spec, child), daemon=True,
                         name=f"render-worker-{len(self._procs)}")

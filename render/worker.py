@@ -17,6 +17,10 @@ import numpy as np
 
 # Backends mujoco's Python bindings can use headless on Linux.
 BACKENDS = ("osmesa", "egl")
+# How frames leave the GL buffer: "sync" (mjr_readPixels: each image waits for the GPU) or
+# "pbo" (each image is queued into a pixel buffer object and the batch is mapped at its end,
+# so a GPU driver need not stall per image). The pixels are the same (tests/test_renderer.py).
+READBACKS = ("sync", "pbo")
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,7 @@ class WorkerSpec:
   shadows: bool = False
   offsamples: int | None = None  # MSAA samples of the offscreen buffer; None = the model's
   target_body: str = "target"
+  readback: str = "sync"  # one of READBACKS
 
 
 def frame_bytes(cameras: tuple[tuple[str, int], ...]) -> int:
@@ -103,6 +108,10 @@ class FrameRenderer:
     self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = spec.shadows
     self.option = mujoco.MjvOption()
     self.perturb = mujoco.MjvPerturb()
+    if spec.readback not in READBACKS:
+      raise ValueError(f"render worker: readback {spec.readback!r} is not one of {READBACKS}")
+    self.pbo = _PixelBuffers(self.ctx, [size for _, size in spec.cameras], spec.capacity) \
+        if spec.readback == "pbo" else None
 
   def render_into(self, qpos, target, outs: list, start: int = 0) -> None:
     """Render ``len(qpos)`` frames into ``outs[c][start + i]`` for each camera ``c``."""
@@ -115,15 +124,80 @@ class FrameRenderer:
       d.qvel[:] = 0
       d.mocap_pos[self.mocap_id] = target[i]
       mj.mj_forward(m, d)
-      for (cam, rect, buf), out in zip(self.views, outs):
+      for c, ((cam, rect, buf), out) in enumerate(zip(self.views, outs)):
         mj.mjv_updateScene(m, d, self.option, self.perturb, cam, mj.mjtCatBit.mjCAT_ALL, self.scene)
         mj.mjr_render(rect, self.scene, self.ctx)
-        mj.mjr_readPixels(buf, None, rect, self.ctx)
-        out[start + i] = buf[::-1]  # GL rows run bottom-up
+        if self.pbo is not None:
+          self.pbo.queue(c, i, rect.width)
+        else:
+          mj.mjr_readPixels(buf, None, rect, self.ctx)
+          out[start + i] = buf[::-1]  # GL rows run bottom-up
+    if self.pbo is not None:
+      self.pbo.collect(qpos.shape[0], outs, start)
 
   def close(self) -> None:
+    if self.pbo is not None:
+      self.pbo.free()
     self.ctx.free()
     self.gl.free()
+
+
+class _PixelBuffers:
+  """One pixel buffer object per (camera, batch slot): ``queue`` resolves the offscreen
+  buffer as ``mjr_readPixels`` does (multisample blit, then RGB bytes at alignment 1) but
+  into a PBO, without waiting; ``collect`` maps them once the batch is drawn."""
+
+  def __init__(self, ctx: Any, sizes: list[int], capacity: int):
+    from OpenGL import GL
+
+    self.GL, self.ctx, self.sizes = GL, ctx, sizes
+    self.ids = [[int(b) for b in np.atleast_1d(GL.glGenBuffers(capacity))] for _ in sizes]
+    for c, size in enumerate(sizes):
+      for b in self.ids[c]:
+        GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, b)
+        GL.glBufferData(GL.GL_PIXEL_PACK_BUFFER, size * size * 3, None, GL.GL_STREAM_READ)
+    GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, 0)
+
+  def queue(self, camera: int, slot: int, size: int) -> None:
+    import ctypes
+    import mujoco
+
+    GL, ctx = self.GL, self.ctx
+    if ctx.offSamples:
+      GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, ctx.offFBO)
+      GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, ctx.offFBO_r)
+      GL.glBlitFramebuffer(0, 0, size, size, 0, 0, size, size, GL.GL_COLOR_BUFFER_BIT,
+                           GL.GL_NEAREST)
+      GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, ctx.offFBO_r)
+    else:
+      GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, ctx.offFBO)
+    GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
+    GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+    GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, self.ids[camera][slot])
+    GL.glReadPixels(0, 0, size, size, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, ctypes.c_void_p(0))
+    GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, 0)
+    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx)  # mjr_render's own binding
+
+  def collect(self, n: int, outs: list, start: int) -> None:
+    import ctypes
+
+    GL = self.GL
+    for c, (size, out) in enumerate(zip(self.sizes, outs)):
+      nbytes = size * size * 3
+      for i in range(n):
+        GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, self.ids[c][i])
+        ptr = GL.glMapBufferRange(GL.GL_PIXEL_PACK_BUFFER, 0, nbytes, GL.GL_MAP_READ_BIT)
+        if not ptr:
+          raise RuntimeError(f"render worker: glMapBufferRange failed (GL error {GL.glGetError()})")
+        frame = np.ctypeslib.as_array(ctypes.cast(ptr, ctypes.POINTER(ctypes.c_uint8)),
+                                      (size, size, 3))
+        out[start + i] = frame[::-1]  # GL rows run bottom-up
+        GL.glUnmapBuffer(GL.GL_PIXEL_PACK_BUFFER)
+    GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, 0)
+
+  def free(self) -> None:
+    for ids in self.ids:
+      self.GL.glDeleteBuffers(len(ids), ids)
 
 
 def write_rows(files: list[tuple[str, int]], views: list, start: int, n: int) -> None:

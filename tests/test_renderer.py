@@ -129,11 +129,32 @@ def test_egl_workers_render_the_osmesa_pixels(pool, model):
     pytest.skip("no Mesa EGL vendor (scripts/setup.sh installs libegl-mesa0)")
   qpos, target = random_states(3, seed=3)
   ref_o, ref_w = pool.render(qpos, target)  # the module's OSMesa pool
-  with BatchRenderer(num_workers=1, backend="egl", model_xml=model) as r:
-    egl_o, egl_w = r.render(qpos, target)
-  assert (green_pixels(egl_o) > 20).all()
-  np.testing.assert_array_equal(egl_o, ref_o)
-  np.testing.assert_array_equal(egl_w, ref_w)
+  for readback in ("sync", "pbo"):
+    with BatchRenderer(num_workers=1, backend="egl", model_xml=model, readback=readback) as r:
+      egl_o, egl_w = r.render(qpos, target)
+    assert (green_pixels(egl_o) > 20).all()
+    np.testing.assert_array_equal(egl_o, ref_o, err_msg=readback)
+    np.testing.assert_array_equal(egl_w, ref_w, err_msg=readback)
+
+
+@pytest.mark.parametrize("offsamples", [None, 0])
+def test_pbo_readback_gives_the_sync_pixels(pool, model, offsamples):
+  """Frames queued into pixel buffer objects and mapped per batch equal mjr_readPixels' frames,
+  with the multisample resolve (the model's MSAA) and without it; over two calls, so the
+  buffers are reused, and in a batch split across chunks."""
+  qpos, target = random_states(9, seed=4)
+  kw = {"model_xml": model, "offsamples": offsamples, "max_chunk": 4}
+  with BatchRenderer(num_workers=1, **kw) as sync:
+    ref = sync.render(qpos, target)
+  with BatchRenderer(num_workers=2, readback="pbo", **kw) as pbo:
+    got = pbo.render(qpos, target)
+    again = pbo.render(qpos[::-1], target[::-1])
+  for r, g, a in zip(ref, got, again):
+    np.testing.assert_array_equal(g, r)
+    np.testing.assert_array_equal(a, r[::-1])
+  assert len({f.tobytes() for f in ref[0]}) == 9
+  with pytest.raises(ValueError, match="readback 'async' is not one of"):
+    BatchRenderer(num_workers=1, model_xml=model, readback="async")
 
 
 NO_SIM_CHILD = r"""
