@@ -1,11 +1,13 @@
 # One device call for the headline (issues 5/6): from-scratch Octo on the default 300 stochastic
-# demos, then closed-loop success over 4 seeds x 256 episodes (1024: issue 6's throughput count)
-# beside the teacher; also the env throughput and the demo dataset's end-to-end time (issues
-# 2/3). bench/gpu_all.sh has the rest.
+# demos, then closed-loop success on seed 0 x 256 episodes beside the teacher (3 seeds). A
+# 570-s call ends there (2026-12-20); its later stages (seeds 1-3, so 1024 episodes, issue 6's
+# throughput count; the sampler ablations) run only with a longer DEADLINE, and
+# bench/gpu_ft_more.sh runs them, with the zero-shot row, in a second call on the warm machine.
 # Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
-# Usage on the device:  source bench/device_env.sh && FT_SECS=130 bash bench/gpu_ft.sh
-# (DEADLINE 570 holds the demos, FT_SECS + 150 s of finetuning and the first eval; FT_SECS=220
-# on 2026-12-20 ran the stage out at 310 s, before the eval, docs/device_runs/2026-12-20_h200_gpu_ft)
+# Usage on the device:  source bench/device_env.sh && FT_SECS=120 bash bench/gpu_ft.sh
+# (DEADLINE 570 holds the demos, FT_SECS + 130 s of finetuning, the teacher's eval and Octo's on
+# seed 0; FT_SECS=220 on 2026-12-20 ran the stage out at 310 s, before the eval: start-up, compile
+# and the held-out passes are outside --time-limit-s, docs/device_runs/2026-12-20_h200_gpu_ft)
 # FT_MODEL (octo_small) and FT_SECS (training seconds, --time-limit-s) scale it to the lease;
 # DEMO_EPISODES (300, the seed's count) sets the demos: this teacher's episodes are ~3 frames, so
 # 300 episodes are ~900 frames, and on CPU 10x the episodes lifted octo_cpu from 12% to 58%.
@@ -20,14 +22,14 @@ stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher 
 stage val_demos 40 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --num-episodes 100 --seed 7919 --out $R/val --gl-backend egl --no-progress
 VAL=(); [ -f $R/val/meta.json ] && VAL=(--val-dataset $R/val)
-stage ft $(( ${FT_SECS:-130} + 150 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
-  --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-130} --steps-per-call 50 \
+stage ft $(( ${FT_SECS:-120} + 130 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
+  --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-120} --steps-per-call 50 \
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft "${VAL[@]}"
+stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
+  --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
 stage eval_octo 240 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --out $R/eval_octo --name "Octo finetuned"
 stage_env
-stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
-  --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
 stage eval_octo_more 330 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2,3} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_octo_more \
   --name "Octo finetuned"

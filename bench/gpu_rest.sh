@@ -6,7 +6,8 @@
 # (issue 5); and, from a profile of bench_octo's train steps (batch 256 and 16), whether
 # they are launch-bound or compute-bound. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
 # Its first run (2026-12-20 05:01, DEADLINE=450, docs/device_runs/2026-12-20_h200_gpu_rest) got
-# all but the 10K-episode dataset's end-to-end time and the finetune steps/s, so those run first
+# all but the 10K-episode dataset's end-to-end time, the finetune steps/s and the batch-16 train
+# step, so the first two run first
 # now, after the renderer's two read-backs side by side (EGL did not scale with workers), then
 # the batch-16 profile; the stages it measured follow as repeats.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh

@@ -186,10 +186,12 @@ class BatchRenderer:
         self._procs.append(p)
         self._conns.append(parent)
         self._views.append(_worker.shm_views(block.buf, self.cameras, self.capacity))
+    self.worker_info = []  # per worker: pid, mujoco version, the read-back it runs
     for i, c in enumerate(self._conns):
       msg = self._recv(i, self.timeout_s, "starting")
       if msg[0] != "ready":
         raise RuntimeError(f"render worker {i} failed to start ({self.backend}):\n{msg[1]}")
+      self.worker_info.append(dict(msg[1]))
 
   def _died(self, i: int, doing: str) -> RuntimeError:
     p = self._procs[i]

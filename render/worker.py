@@ -240,7 +240,8 @@ def main(spec: WorkerSpec, conn) -> None:
     shm = shared_memory.SharedMemory(name=spec.shm_name)
     outs = shm_views(shm.buf, spec.cameras, spec.capacity)
     renderer = FrameRenderer(spec)
-    conn.send(("ready", {"pid": os.getpid(), "mujoco": mujoco.__version__}))
+    conn.send(("ready", {"pid": os.getpid(), "mujoco": mujoco.__version__,
+                         "readback": "sync" if renderer.pbo is None else "pbo"}))
   except BaseException:  # noqa: BLE001 -- report every start failure to the parent
     conn.send(("error", traceback.format_exc()))
     return

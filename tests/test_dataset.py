@@ -215,7 +215,7 @@ def random_teacher(path: Path) -> Path:
 
 def test_collect_demos_end_to_end(tmp_path):
   """Real env + teacher checkpoint -> rollout -> renderer -> dataset -> contact sheet."""
-  pytest.importorskip("mjx_octo.envs", reason="FrankaReach not written yet")
+  pytest.importorskip("mjx_octo.envs.franka_reach", reason="FrankaReach not written yet")
   from render import BatchRenderer
   from train.collect_demos import main
 

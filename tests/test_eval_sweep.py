@@ -115,7 +115,7 @@ def make_tiny_teacher(path, seed=0):
 
 @pytest.fixture(scope="module")
 def real_stack():
-  pytest.importorskip("mjx_octo.envs", reason="FrankaReach not available yet")
+  pytest.importorskip("mjx_octo.envs.franka_reach", reason="FrankaReach not available yet")
   pytest.importorskip("mjx_octo.teacher.policy")
   pytest.importorskip("render.batch_renderer")
 

@@ -145,8 +145,10 @@ def test_pbo_readback_gives_the_sync_pixels(pool, model, offsamples):
   qpos, target = random_states(9, seed=4)
   kw = {"model_xml": model, "offsamples": offsamples, "max_chunk": 4}
   with BatchRenderer(num_workers=1, **kw) as sync:
+    assert sync.worker_info[0]["readback"] == "sync"
     ref = sync.render(qpos, target)
   with BatchRenderer(num_workers=2, readback="pbo", **kw) as pbo:
+    assert [w["readback"] for w in pbo.worker_info] == ["pbo", "pbo"]
     got = pbo.render(qpos, target)
     again = pbo.render(qpos[::-1], target[::-1])
   for r, g, a in zip(ref, got, again):
@@ -177,15 +179,15 @@ except ImportError as e:
 
 
 def test_renderer_loads_without_brax_or_mjx():
-  """A render-only host (the OSMesa device call carries mujoco alone) renders the Panda; only
-  the env itself needs brax and mujoco-mjx."""
+  """A render-only host (the OSMesa device call carries mujoco, the image has jax) renders the
+  Panda; only the env itself needs brax and mujoco-mjx."""
   import os
   import subprocess
   import sys
   from pathlib import Path
 
   import mjx_octo.envs as envs
-  from mjx_octo.envs import franka_reach
+  franka_reach = pytest.importorskip("mjx_octo.envs.franka_reach")
 
   assert envs.FrankaReach is franka_reach.FrankaReach and "FrankaReach" in dir(envs)
   with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):

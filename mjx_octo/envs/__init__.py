@@ -1,7 +1,7 @@
 """Envs stage: the Panda model, the FrankaReach brax env and its training wrappers.
 
 Names resolve on first use (PEP 562), so the Panda model and its renderer
-(``mjx_octo.envs.panda_model``, ``render/``) load with mujoco alone: brax and mujoco-mjx are
+(``mjx_octo.envs.panda_model``, ``render/``) load with mujoco and jax: brax and mujoco-mjx are
 imported only by what needs the env.
 """
 
