@@ -2,7 +2,8 @@
 # demos, then closed-loop success on seed 0 x 256 episodes beside the teacher (3 seeds). A
 # 570-s call ends there (2026-12-20); its later stages (seeds 1-3, so 1024 episodes, issue 6's
 # throughput count; the sampler ablations) run only with a longer DEADLINE, and
-# bench/gpu_ft_more.sh runs them, with the zero-shot row, in a second call on the warm machine.
+# bench/gpu_ft_more.sh runs Octo's evals, the zero-shot row and the ablations in a second call on
+# the warm machine (with FT_SECS=315, for the recipe's 25K steps, this call ends at the teacher).
 # Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
 # Usage on the device:  source bench/device_env.sh && FT_SECS=120 bash bench/gpu_ft.sh
 # (DEADLINE 570 holds the demos, FT_SECS + 130 s of finetuning, the teacher's eval and Octo's on

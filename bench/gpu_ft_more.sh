@@ -1,8 +1,11 @@
 # The second device call of the headline, on the machine bench/gpu_ft.sh just ran on (while it
 # is still warm, so /tmp/ft/ft holds that call's checkpoint): the evals one 570-s call cannot
-# hold. Octo on seeds 1-3 (with seed 0, 1024 episodes: issue 6's throughput count), Octo
-# zero-shot (the run's exported backbone, untrained head) on seeds 0-2, the official-sampler ablation and
-# the 16-sample mean, then the seed's table over every row it has (gpu_ft.sh's too).
+# hold, in order of worth under DEADLINE. Octo on seeds 0-3 in one command (1024 episodes:
+# issue 6's throughput count, one pooled row), Octo zero-shot on seed 0 (the run's exported
+# backbone with an untrained head, as in the README pipeline), then the official-sampler and
+# 16-sample ablations as far as DEADLINE reaches; then the seed's table with gpu_ft.sh's teacher.
+# For the recipe's 25K steps, give gpu_ft.sh FT_SECS=315 (80 steps/s for octo-small on an H200):
+# that call then ends after the teacher's eval, and this one does Octo's.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_ft_more.sh
 set -u
 R=/tmp/ft_more PACK=ft_more
@@ -12,22 +15,23 @@ if [ ! -d "$FT/checkpoints" ]; then
   echo "gpu_ft_more: no $FT/checkpoints on this machine: run bench/gpu_ft.sh first (FT=DIR to point elsewhere)"
   exit 1
 fi
-stage eval_octo_more 330 python3 -m train.eval --policy octo --checkpoint $FT --seeds 1,2,3 \
-  --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_octo_more \
+# ~90 s a seed at N = 256 with this policy (2026-12-20), plus ~60 s of model build and compile
+stage eval_octo_1024 420 python3 -m train.eval --policy octo --checkpoint $FT --seeds 0,1,2,3 \
+  --num-envs 256 --gl-backend egl --no-progress --video-episodes 4 --out $R/eval_octo_1024 \
   --name "Octo finetuned"
 # zero-shot loads an exported model (the run's backbone); without one, a fresh octo_small
 ZERO=(); [ -f "$FT/export/config.json" ] && ZERO=(--checkpoint "$FT/export")
-stage eval_zero 200 python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" --seeds 0,1,2 \
+stage eval_zero 150 python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
-  --name "Octo zero-shot"
+  --name "Octo zero-shot (untrained head)"
 stage eval_official 150 python3 -m train.eval --policy octo --checkpoint $FT --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
   --out $R/eval_octo_official --name "Octo finetuned (official sampler)"
 stage eval_k16 180 python3 -m train.eval --policy octo --checkpoint $FT --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
   --out $R/eval_octo_k16 --name "Octo finetuned (mean of 16 samples)"
-done_evals=$(for d in /tmp/ft/eval_teacher /tmp/ft/eval_octo $R/eval_octo_more $R/eval_zero \
-  $R/eval_octo_official $R/eval_octo_k16; do [ -f $d/summary.json ] && echo $d; done)
+done_evals=$(for d in /tmp/ft/eval_teacher $R/eval_octo_1024 $R/eval_zero $R/eval_octo_official \
+  $R/eval_octo_k16; do [ -f $d/summary.json ] && echo $d; done)
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack
 echo; echo "[gpu_ft_more] stages:"; cat $R/stages.txt
