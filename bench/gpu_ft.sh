@@ -34,12 +34,7 @@ stage_env
 stage eval_octo_more 330 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds ${MORE_SEEDS:-1,2,3} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_octo_more \
   --name "Octo finetuned"
-stage eval_official 150 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
-  --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
-  --out $R/eval_octo_official --name "Octo finetuned (official sampler)"
-stage eval_k16 180 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \
-  --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
-  --out $R/eval_octo_k16 --name "Octo finetuned (mean of 16 samples)"
+stage_octo_ablations $R/ft
 stage_octo_base 100 70
 done_evals=$(for d in eval_teacher eval_octo eval_octo_more eval_octo_k16 eval_octo_official; do
   [ -f $R/$d/summary.json ] && echo $R/$d; done)  # a skipped stage leaves no row

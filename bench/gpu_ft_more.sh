@@ -24,12 +24,7 @@ ZERO=(); [ -f "$FT/export/config.json" ] && ZERO=(--checkpoint "$FT/export")
 stage eval_zero 150 python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" --seeds 0 \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
   --name "Octo zero-shot (untrained head)"
-stage eval_official 150 python3 -m train.eval --policy octo --checkpoint $FT --seeds 0 \
-  --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
-  --out $R/eval_octo_official --name "Octo finetuned (official sampler)"
-stage eval_k16 180 python3 -m train.eval --policy octo --checkpoint $FT --seeds 0 \
-  --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
-  --out $R/eval_octo_k16 --name "Octo finetuned (mean of 16 samples)"
+stage_octo_ablations $FT
 done_evals=$(for d in /tmp/ft/eval_teacher $R/eval_octo_1024 $R/eval_zero $R/eval_octo_official \
   $R/eval_octo_k16; do [ -f $d/summary.json ] && echo $d; done)
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
