@@ -8,6 +8,7 @@ backend into the child's environment, and :func:`main` checks what mujoco chose.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import traceback
 from dataclasses import dataclass
@@ -110,7 +111,8 @@ class FrameRenderer:
     self.perturb = mujoco.MjvPerturb()
     if spec.readback not in READBACKS:
       raise ValueError(f"render worker: readback {spec.readback!r} is not one of {READBACKS}")
-    self.pbo = _PixelBuffers(self.ctx, [size for _, size in spec.cameras], spec.capacity) \
+    sizes = [size for _, size in spec.cameras]
+    self.pbo = _PixelBuffers(mujoco, self.ctx, sizes, spec.capacity) \
         if spec.readback == "pbo" else None
 
   def render_into(self, qpos, target, outs: list, start: int = 0) -> None:
@@ -147,10 +149,10 @@ class _PixelBuffers:
   buffer as ``mjr_readPixels`` does (multisample blit, then RGB bytes at alignment 1) but
   into a PBO, without waiting; ``collect`` maps them once the batch is drawn."""
 
-  def __init__(self, ctx: Any, sizes: list[int], capacity: int):
-    from OpenGL import GL
+  def __init__(self, mj: Any, ctx: Any, sizes: list[int], capacity: int):
+    from OpenGL import GL  # like mujoco, only once the worker has chosen its GL backend
 
-    self.GL, self.ctx, self.sizes = GL, ctx, sizes
+    self.GL, self.mj, self.ctx, self.sizes = GL, mj, ctx, sizes
     self.ids = [[int(b) for b in np.atleast_1d(GL.glGenBuffers(capacity))] for _ in sizes]
     for c, size in enumerate(sizes):
       for b in self.ids[c]:
@@ -159,10 +161,7 @@ class _PixelBuffers:
     GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, 0)
 
   def queue(self, camera: int, slot: int, size: int) -> None:
-    import ctypes
-    import mujoco
-
-    GL, ctx = self.GL, self.ctx
+    GL, mj, ctx = self.GL, self.mj, self.ctx
     if ctx.offSamples:
       GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, ctx.offFBO)
       GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, ctx.offFBO_r)
@@ -176,11 +175,9 @@ class _PixelBuffers:
     GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, self.ids[camera][slot])
     GL.glReadPixels(0, 0, size, size, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, ctypes.c_void_p(0))
     GL.glBindBuffer(GL.GL_PIXEL_PACK_BUFFER, 0)
-    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx)  # mjr_render's own binding
+    mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, ctx)  # mjr_render's own binding
 
   def collect(self, n: int, outs: list, start: int) -> None:
-    import ctypes
-
     GL = self.GL
     for c, (size, out) in enumerate(zip(self.sizes, outs)):
       nbytes = size * size * 3
