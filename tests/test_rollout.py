@@ -104,6 +104,22 @@ def test_seeded_rollouts_repeat_and_ignore_chunking():
   assert _same(a, _roll(seed=3, chunk_size=3), atol=1e-5)
 
 
+def test_demo_episodes_are_never_eval_episodes():
+  """Demos of seed s come from their own reset stream: no eval seed replays them (eval seed 0
+  once held exactly the default seed-0 demos' targets, so it scored training episodes)."""
+  from mjx_octo.evaluation.closed_loop import ClosedLoopRunner
+  from mjx_octo.rollout import DEMO_RESET_STREAM
+  demos = _roll(n=8, seed=0).target[:, 0]  # (E, 3)
+  base = jax.random.fold_in(jax.random.PRNGKey(0), DEMO_RESET_STREAM)
+  keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(8))
+  np.testing.assert_array_equal(demos, jax.vmap(ENV.reset)(keys).pipeline_state["target"])
+  runner = ClosedLoopRunner(env=ENV, max_steps=12, success_dist=SUCCESS)
+  for seed in range(4):
+    evals = np.asarray(runner._reset(jax.random.PRNGKey(seed), 8)["target"])
+    gaps = np.linalg.norm(evals[:, None] - demos[None], axis=-1)
+    assert gaps.min() > 1e-3, f"eval seed {seed} shares a target with the seed-0 demos"
+
+
 def test_deterministic_repeats_stochastic_varies():
   det1 = _roll(deterministic=True, action_seed=1)
   det2 = _roll(deterministic=True, action_seed=2)

@@ -32,7 +32,7 @@ class CollectDemosConfig:
   deterministic: bool = False  # mean action instead of samples (stochastic demos generalise)
   action_noise: float = 0.0  # DART: the env executes a + N(0, σ²) (clipped); labels stay a
   keep_failures: bool = False  # also write episodes that never reached the target
-  seed: int = 0  # keys the targets and the action noise
+  seed: int = 0  # keys the targets and the action noise (targets no eval seed shares)
   num_steps: int | None = None  # control steps per episode; None = the env's MAX_STEPS
   chunk_size: int = 4096  # envs per jitted scan (memory bound on the accelerator)
   num_workers: int | None = None  # render workers; None = one per core (capped)
@@ -80,7 +80,7 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
   from mjx_octo.dataset import format as fmt
   from mjx_octo.dataset.writer import DatasetWriter, camera_meta, check_target, episode_meta
   from mjx_octo.envs import ACTION_SCALE, MAX_STEPS, SUCCESS_DIST, FrankaReach
-  from mjx_octo.rollout import check_action_noise, collect_rollouts
+  from mjx_octo.rollout import DEMO_RESET_STREAM, check_action_noise, collect_rollouts
   from mjx_octo.teacher import load_teacher
   from render import BatchRenderer
 
@@ -157,6 +157,7 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
                   "success_dist": float(SUCCESS_DIST)},
           "provenance": {
               "teacher": str(Path(cfg.teacher).absolute()), "seed": cfg.seed,
+              "reset_stream": DEMO_RESET_STREAM,  # disjoint from every eval seed's episodes
               "deterministic": cfg.deterministic, "keep_failures": cfg.keep_failures,
               "action_noise": cfg.action_noise,
               "config": to_dict(cfg), "git_commit": _git_commit(),

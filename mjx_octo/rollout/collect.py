@@ -10,6 +10,11 @@ Every random draw is keyed by the episode's index (reset: ``fold_in(reset_key,
 e)``; action noise at step t: ``fold_in(fold_in(action_key, e), t)``), so an
 episode is the same whatever the chunk size or the number of episodes.
 
+Demo resets come from their own stream, ``reset_key = fold_in(PRNGKey(seed),
+DEMO_RESET_STREAM)``, which the closed-loop eval never uses (its episodes are
+``fold_in(fold_in(PRNGKey(s), 0), i)``): demos of seed 0 are not the episodes of
+eval seed 0, so no eval seed replays a model's training targets.
+
 ``action_noise`` is DART-style noise injection (Laskey et al. 2017): the env executes
 ``clip(a + action_noise * N(0, I), -1, 1)`` while the recorded labels stay the teacher's
 ``a`` for the state it saw. The teacher's own corrections from the perturbed states are
@@ -31,6 +36,9 @@ import numpy as np
 QPOS, FINGERTIP, TARGET = slice(0, 7), slice(14, 17), slice(17, 20)
 DEFAULT_CHUNK = 4096
 _NOISE_SALT = 0x0DA27  # executed-action noise key = fold_in(policy key, salt)
+# Demo reset keys: fold_in(PRNGKey(seed), this). Until 2026-12-20 demos used stream 0, the eval's,
+# so demos of seed s were the first episodes of eval seed s (mjx_octo.evaluation.closed_loop).
+DEMO_RESET_STREAM = 2
 
 STEP_FIELDS = ("qpos", "target", "state", "action", "teacher_action", "distance", "success")
 
@@ -212,7 +220,7 @@ def collect_rollouts(env: Any, policy: Any, num_episodes: int, seed: int = 0, *,
   if chunk < 1:
     raise ValueError(f"collect_rollouts: chunk_size must be >= 1, got {chunk_size}")
   fn = chunk_fn or cached_chunk_fn(env, num_steps, action_scale, action_noise)
-  reset_key = jax.random.fold_in(jax.random.PRNGKey(seed), 0)
+  reset_key = jax.random.fold_in(jax.random.PRNGKey(seed), DEMO_RESET_STREAM)
   action_key = jax.random.fold_in(jax.random.PRNGKey(seed if action_seed is None else action_seed), 1)
   t0 = time.perf_counter()
   parts = []
