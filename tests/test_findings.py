@@ -18,7 +18,7 @@ from train.eval import EvalConfig
 
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
-           "finding_cpu_smoke")
+           "finding_proprio", "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -155,6 +155,9 @@ def test_shipped_presets_plan(name):
   if name == "finding_dart":  # two datasets, the second executed with noise
     assert steps[0]["demos_dir"] != steps[1]["demos_dir"]
     assert steps[1]["demos_args"][steps[1]["demos_args"].index("--action-noise") + 1] == "0.3"
+  if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
+    assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
+    assert [s["ft_args"][s["ft_args"].index("--proprio") + 1] for s in steps] == ["none", "qpos"]
 
 
 # ------------------------------------------------------------------ report pieces

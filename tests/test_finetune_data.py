@@ -87,6 +87,51 @@ def test_windows_chunks_and_padding():
   np.testing.assert_array_equal(obs["pad_mask_dict"]["image_primary"], np.ones((B, W), bool))
 
 
+def test_proprio_windows_follow_the_images_and_are_normalised():
+  """--proprio: the window's state rows ride with its images (same padding), normalised by the
+  dataset's mean/std; a column that never moved is centred, not divided by ~0."""
+  arrays = make_arrays()
+  n = arrays.num_frames
+  low = np.random.default_rng(3).normal(size=(n, 7)).astype(np.float32)
+  low[:, 0] = np.arange(n)
+  low[:, 6] = 0.25  # a joint the demos never moved
+  stats = {"mean": low.mean(0), "std": low.std(0)}
+  arrays = dataclasses.replace(arrays, proprio=low, proprio_stats=stats)
+  norm = D.proprio_norm(stats)
+  assert norm[1][6] == 1.0 and np.all(norm[1][:6] == stats["std"][:6])
+  rep = parallel.replicated(parallel.make_mesh(jax.devices()[:1]))
+  with pytest.raises(ValueError, match="no normalisation"):
+    D.place_data(arrays, np.zeros(7, np.float32), np.ones(7, np.float32), rep, True)
+  data = D.place_data(arrays, np.zeros(7, np.float32), np.ones(7, np.float32), rep, True,
+                      proprio=norm)
+  wi = D.sample_window_index(jax.random.PRNGKey(2), data.index, 256, 3, 4)
+  batch = jax.device_get(D.assemble_batch(data, wi))
+  obs = batch["observation"]
+  frames = obs["image_primary"][:, :, 0, 0, 0].astype(int)  # (B, W), padding included
+  assert obs["proprio"].shape == (256, 3, 7)
+  np.testing.assert_allclose(obs["proprio"], (low[frames] - norm[0]) / norm[1], rtol=1e-6)
+  np.testing.assert_allclose(obs["proprio"][..., 6], 0.0, atol=1e-6)
+  assert not obs["timestep_pad_mask"].all()  # some windows start before their episode
+  np.testing.assert_array_equal(obs["pad_mask_dict"]["proprio"], np.ones((256, 3), bool))
+  # without proprio the batch has no such key (an images-only model's inputs are unchanged)
+  plain = jax.device_get(D.assemble_batch(place(make_arrays()), wi))["observation"]
+  assert "proprio" not in plain and "proprio" not in plain["pad_mask_dict"]
+
+
+def test_from_dataset_proprio_columns_and_errors(tmp_path):
+  from mjx_octo.dataset import load_dataset
+  write_tiny_dataset(tmp_path / "d")
+  ds = load_dataset(tmp_path / "d")
+  for name, dims in (("qpos", 7), ("qpos_qvel", 14)):
+    arr = D.from_dataset(ds, ["primary"], name)
+    np.testing.assert_array_equal(arr.proprio, ds["state"][:, :dims])
+    assert arr.proprio_dim == dims and arr.proprio_stats["mean"].shape == (dims,)
+    np.testing.assert_allclose(arr.proprio_stats["std"], ds["state"][:, :dims].std(0), rtol=1e-4)
+  assert D.from_dataset(ds, ["primary"]).proprio is None
+  with pytest.raises(ValueError, match="--proprio 'joints'"):
+    D.from_dataset(ds, ["primary"], "joints")
+
+
 def test_sampling_is_a_function_of_seed_and_step():
   data = place(make_arrays())
   rng = jax.random.PRNGKey(7)

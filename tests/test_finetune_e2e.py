@@ -147,6 +147,58 @@ def test_policy_num_samples_averages_denoised_chunks():
                action_dim=7, image_shapes=shapes, num_samples=0)
 
 
+class _ProprioHead:
+  def predict_action(self, out, rng=None, train=False, clip_x0=None):
+    """Entry h of the chunk is the first proprio dim of window slot h % W (normalised)."""
+    low = out["obs"]["proprio"][..., 0]  # (N, W)
+    h = jnp.arange(4)
+    return jnp.broadcast_to(low[:, h % low.shape[1]][:, :, None], (low.shape[0], 4, 7))
+
+
+class ProprioModule(FakeModule):
+  heads = {"action": _ProprioHead()}
+
+
+def test_policy_proprio_window_from_the_env_state():
+  """The eval policy reads the env obs' leading columns as proprio, normalised and windowed as
+  the train batch is (the episode's first state fills the window)."""
+  from mjx_octo.finetune.policy import OctoPolicy
+  shapes = {"image_primary": (4, 4, 3)}
+  p_mean, p_std = np.full(7, 1.0, np.float32), np.full(7, 2.0, np.float32)
+
+  def obs(t):
+    state = np.zeros((2, 20), np.float32)
+    state[:, 0] = [10.0 * t + 1, 10.0 * t + 3]  # qpos[0] per env and step
+    state[:, 7:] = 99.0  # qvel and the rest: not read with qpos
+    return {"state": state, "image_primary": np.zeros((2, 4, 4, 3), np.uint8)}
+
+  # actions in env units; a std of 10 keeps them unclipped: env = norm * 10 / 0.1 / 1000
+  pol = OctoPolicy(ProprioModule(), {}, {}, np.zeros(7), np.full(7, 1e-3), window=2,
+                   action_horizon=4, action_dim=7, image_shapes=shapes, actions_per_chunk=2,
+                   proprio_dim=7, proprio_norm=(p_mean, p_std))
+  assert pol.info["input"] == "overhead+proprio(7)"
+  carry = pol.init_carry(2)
+  assert carry["hist"]["proprio"].shape == (2, 2, 7)
+  got = []
+  for t in range(3):
+    carry, a = pol.act(carry, obs(t), jax.random.PRNGKey(t))
+    got.append(np.asarray(a)[:, 0] * 0.1 / 1e-3)
+  norm = lambda x: (x - 1.0) / 2.0
+  # t=0: window (s0, s0) -> h0 = slot 0 = s0; t=1: same chunk, h1 = slot 1 (= s0 still);
+  # t=2: replan on (s1, s2) -> h0 = s1
+  np.testing.assert_allclose(got[0], norm(np.array([1.0, 3.0])), rtol=1e-5)
+  np.testing.assert_allclose(got[1], norm(np.array([1.0, 3.0])), rtol=1e-5)
+  np.testing.assert_allclose(got[2], norm(np.array([11.0, 13.0])), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(carry["hist"]["proprio"])[:, :, 0],
+                             norm(np.array([[11.0, 21.0], [13.0, 23.0]])), rtol=1e-5)
+  with pytest.raises(KeyError, match="'state'"):
+    pol.act(carry, {"image_primary": obs(0)["image_primary"]}, jax.random.PRNGKey(0))
+  with pytest.raises(ValueError, match="proprio stats"):
+    OctoPolicy(ProprioModule(), {}, {}, np.zeros(7), np.ones(7), window=2, action_horizon=4,
+               action_dim=7, image_shapes=shapes, proprio_dim=7,
+               proprio_norm=(np.zeros(14), np.ones(14)))
+
+
 @pytest.mark.slow
 def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   pytest.importorskip("mjx_octo.envs.franka_reach")

@@ -195,3 +195,38 @@ def test_mismatched_inputs_fail_before_training(work, straight, tmp_path):
     octo_ft.main(args(work, "straight", **{"no-resume": True}))
   assert sorted(p.name for p in (straight / "checkpoints").iterdir() if p.name.isdigit()) == \
       ["2", "4", "6"]  # nothing was trained or overwritten
+
+
+def test_proprio_run_exports_its_stats_and_its_policy_reads_the_state(work, straight, tmp_path):
+  """--proprio qpos end to end: the model gains a low-dim tokenizer, the export carries the
+  proprio statistics, train.eval's loader reads the env state with them, and a checkpoint made
+  without proprio refuses to resume with it."""
+  from mjx_octo.evaluation.policies import build_policy
+  from mjx_octo.octo import checkpoint as octo_ckpt
+  from train import octo_ft
+  res = octo_ft.main(args(work, tmp_path / "p", proprio="qpos", **{"num-steps": 2}))
+  assert res["status"] == "done"
+  export = tmp_path / "p" / "export"
+  config = octo_ckpt.read_config(export)
+  tok = config["model"]["observation_tokenizers"]["proprio"]
+  assert tok["name"] == "LowdimObsTokenizer" and tok["kwargs"]["obs_keys"] == ["proprio"]
+  assert config["finetune"]["proprio"] == "qpos"
+  stats = octo_ckpt.read_dataset_statistics(export)
+  from mjx_octo.dataset import load_dataset
+  state = load_dataset(work / "data")["state"][:, :7]
+  np.testing.assert_allclose(stats["proprio"]["mean"], state.mean(0), rtol=1e-4, atol=1e-6)
+  pol = build_policy("octo", str(export))
+  assert pol.proprio_dim == 7 and pol.info["input"].endswith("proprio(7)")
+  base = {"image_primary": np.zeros((2, 32, 32, 3), np.uint8),
+          "image_wrist": np.zeros((2, 16, 16, 3), np.uint8)}
+  rng = np.random.default_rng(0)
+  s1, s2 = (rng.normal(size=(2, 20)).astype(np.float32) for _ in range(2))
+  key = jax.random.PRNGKey(0)
+  act = lambda s: np.asarray(pol.act(pol.init_carry(2), {**base, "state": s}, key)[1])
+  np.testing.assert_array_equal(act(s1), act(s1.copy()))
+  assert not np.allclose(act(s1), act(s2))  # the action depends on the joint angles
+  s3 = s1.copy()
+  s3[:, 7:] += 5.0  # qvel, fingertip, target: not part of --proprio qpos
+  np.testing.assert_array_equal(act(s1), act(s3))
+  with pytest.raises(SystemExit, match="checkpoint has proprio='none' but this run has 'qpos'"):
+    octo_ft.main(args(work, "straight", proprio="qpos", **{"num-steps": 8}))

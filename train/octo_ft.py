@@ -108,6 +108,21 @@ def model_config_for(cfg: FinetuneConfig, base: Mapping[str, Any], arrays: data_
       kept[name] = spec
     else:
       log.info("model: dropping observation tokenizer %r (%s not in --cameras)", name, keys)
+  low = {n for n, spec in kept.items() if spec.get("name") == "LowdimObsTokenizer"}
+  if cfg.proprio == "none":
+    for name in sorted(low):
+      log.info("model: dropping observation tokenizer %r (--proprio none)", name)
+      del kept[name]
+  elif not low:
+    # octo's finetuning example's tokenizer: one token per (normalised) dim, no binning
+    kept["proprio"] = {"module": "octo.model.components.tokenizers", "name": "LowdimObsTokenizer",
+                       "args": [], "kwargs": {"obs_keys": ["proprio"], "n_bins": 256,
+                                              "bin_type": "normal", "low": -2.0, "high": 2.0}}
+  elif any(kept[n].get("kwargs", {}).get("obs_keys") != ["proprio"] for n in low):
+    raise InputMismatch(f"{where}: the model's low-dim tokenizers {sorted(low)} read other keys "
+                        "than ['proprio']; --proprio feeds only 'proprio'")
+  if cfg.proprio != "none" and arrays.proprio is None:
+    raise InputMismatch(f"{where}: --proprio {cfg.proprio} but the arrays carry no proprio")
   model["observation_tokenizers"] = kept
   read = {k for keys in _tokenizer_cameras(model).values() for k in keys}
   missing = sorted(read - set(arrays.images))
@@ -143,6 +158,7 @@ def model_config_for(cfg: FinetuneConfig, base: Mapping[str, Any], arrays: data_
   config.setdefault("dataset_kwargs", {}).setdefault("frame_transform_kwargs", {})[
       "resize_size"] = sizes
   config["finetune"] = {"instruction": cfg.instruction, "cameras": list(cfg.cameras),
+                        "proprio": cfg.proprio,
                         "model": cfg.model if not cfg.pretrained else None,
                         "pretrained": cfg.pretrained, "dataset": str(cfg.dataset)}
   return config
@@ -178,7 +194,7 @@ def split_validation(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, where: st
     raise InputMismatch(f"--val-dataset: {e}") from None
   vwhere = f"--val-dataset {vds.path}"
   try:
-    val = data_lib.from_dataset(vds, cfg.cameras)
+    val = data_lib.from_dataset(vds, cfg.cameras, cfg.proprio)
   except ValueError as e:
     raise InputMismatch(f"{vwhere}: {e}") from None
   if val.action_dim != arrays.action_dim:
@@ -203,6 +219,10 @@ def check_pretrained_cameras(pre_batch: Mapping[str, Any], arrays: data_lib.Demo
         raise InputMismatch(f"{e} (the dataset's frames)") from None
 
 
+def lowdim_dims(arrays: data_lib.DemoArrays) -> dict[str, int]:
+  return {"proprio": arrays.proprio_dim} if arrays.proprio is not None else {}
+
+
 def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
                 statistics: Mapping[str, Any], attention_impl: str = "einsum"
                 ) -> tuple[Any, str]:
@@ -218,7 +238,7 @@ def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
     check_pretrained_cameras(pre_batch, arrays, where)
     config = model_config_for(cfg, pre_config, arrays, where,
                               model_input_shapes(cfg, pre_config, pre_batch))
-    batch = make_example_batch(config, window_size=cfg.window)
+    batch = make_example_batch(config, window_size=cfg.window, lowdim_dims=lowdim_dims(arrays))
     model, report = swap_head(cfg.pretrained, config, batch, reinit=("heads_action/*",), rng=rng,
                               dataset_statistics=dict(statistics), dtype=dtype,
                               attention_impl=attention_impl, remat=cfg.remat)
@@ -227,7 +247,7 @@ def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
     return model, how
   where = f"--model {cfg.model}"
   config = model_config_for(cfg, load_config(cfg.model), arrays, where)
-  batch = make_example_batch(config, window_size=cfg.window)
+  batch = make_example_batch(config, window_size=cfg.window, lowdim_dims=lowdim_dims(arrays))
   model = OctoModel.from_config(config, batch, text_processor="config", rng=rng,
                                 dataset_statistics=dict(statistics), dtype=dtype,
                                 attention_impl=attention_impl, remat=cfg.remat)
@@ -292,7 +312,7 @@ def run_meta(cfg: FinetuneConfig, arrays: data_lib.DemoArrays,
   data_shapes = arrays.image_shapes()
   model_shapes = dict(model_shapes or {})
   return {"action_dim": arrays.action_dim, "action_horizon": cfg.action_horizon,
-          "window": cfg.window, "cameras": list(cfg.cameras),
+          "window": cfg.window, "cameras": list(cfg.cameras), "proprio": cfg.proprio,
           "image_shapes": {k: list(model_shapes.get(k, v)) for k, v in data_shapes.items()},
           "dataset_image_shapes": {k: list(v) for k, v in data_shapes.items()},
           "model": cfg.pretrained or cfg.model, "seed": cfg.seed, "batch_size": cfg.batch_size,
@@ -417,7 +437,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   # ---- inputs, all checked before anything heavy
   ds = load_dataset(cfg.dataset, verify="fast")
   try:
-    arrays = data_lib.from_dataset(ds, cfg.cameras)
+    arrays = data_lib.from_dataset(ds, cfg.cameras, cfg.proprio)
   except ValueError as e:
     raise InputMismatch(str(e)) from e
   check_dataset(arrays, cfg, str(ds.path))
@@ -436,7 +456,10 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                           f"{resume_step}); resume (the default) or pick another --out")
     for note in ckpt_lib.check_meta(ck.restore_meta(resume_step), meta, where):
       log.warning("resume: %s", note)
-  stats = ckpt_lib.dataset_statistics(arrays.action_stats, arrays.num_frames, num_episodes)
+  stats = ckpt_lib.dataset_statistics(arrays.action_stats, arrays.num_frames, num_episodes,
+                                      arrays.proprio_stats)
+  low_norm = (data_lib.proprio_norm(arrays.proprio_stats) if arrays.proprio is not None
+              else None)
   mean = np.asarray(arrays.action_stats["mean"], np.float32)
   std = np.asarray(arrays.action_stats["std"], np.float32)
 
@@ -477,7 +500,10 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   log.info("data: %d frames, %d train episodes; %s -> %s", arrays.num_frames,
            len(arrays.episode_starts), why,
            "images on device" if on_device else "host prefetch")
-  data = data_lib.place_data(arrays, mean, std, rep, on_device)
+  if arrays.proprio is not None:
+    log.info("proprio: %s, the first %d columns of state.npy, normalised by the dataset's "
+             "mean/std (stored in dataset_statistics.json)", cfg.proprio, arrays.proprio_dim)
+  data = data_lib.place_data(arrays, mean, std, rep, on_device, proprio=low_norm)
   from mjx_octo.finetune.policy import make_tasks
   tasks_host = make_tasks(model, cfg.instruction)
   tasks = parallel.replicate(tasks_host, mesh)
@@ -494,7 +520,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   if val_arrays is not None:
     val_set = make_val_set(val_arrays, mean, std, num_windows=cfg.val_windows,
                            batch_size=cfg.batch_size, window=cfg.window,
-                           horizon=cfg.action_horizon, mesh=mesh, source=val_source)
+                           horizon=cfg.action_horizon, mesh=mesh, source=val_source,
+                           proprio=low_norm)
     val_fn = make_val_loss(model.module, mesh, cfg.batch_size, image_sizes_of(model.example_batch))
     val_info = {"source": val_set.source, "episodes": val_set.num_episodes,
                 "frames": val_set.num_frames, "windows": val_set.num_windows}

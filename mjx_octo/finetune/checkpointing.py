@@ -29,7 +29,8 @@ import orbax.checkpoint as ocp
 log = logging.getLogger(__name__)
 
 # Keys of ``meta`` that must match for a resume (the rest are reported when they differ).
-STRUCTURAL_KEYS = ("action_dim", "action_horizon", "window", "cameras", "image_shapes", "model")
+STRUCTURAL_KEYS = ("action_dim", "action_horizon", "window", "cameras", "image_shapes", "model",
+                   "proprio")
 
 
 class CheckpointMismatch(ValueError):
@@ -159,12 +160,20 @@ class StopSignals:
 
 
 def dataset_statistics(action_stats: Mapping[str, Any], num_transitions: int,
-                       num_trajectories: int) -> dict[str, Any]:
-  """Octo's layout: {"action": {mean, std, min, max, p01, p99, mask}, counts}."""
-  action = {k: np.asarray(v, np.float32).tolist() for k, v in action_stats.items()
-            if k in ("mean", "std", "min", "max", "p01", "p99")}
-  action["mask"] = [True] * len(action["mean"])
-  return {"action": action, "num_transitions": int(num_transitions),
+                       num_trajectories: int,
+                       proprio_stats: Mapping[str, Any] | None = None) -> dict[str, Any]:
+  """Octo's layout: {"action": {mean, std, min, max, p01, p99, mask}, ["proprio": same],
+  counts}."""
+  def entry(stats: Mapping[str, Any]) -> dict[str, Any]:
+    out = {k: np.asarray(v, np.float32).tolist() for k, v in stats.items()
+           if k in ("mean", "std", "min", "max", "p01", "p99")}
+    out["mask"] = [True] * len(out["mean"])
+    return out
+
+  doc = {"action": entry(action_stats)}
+  if proprio_stats is not None:
+    doc["proprio"] = entry(proprio_stats)
+  return {**doc, "num_transitions": int(num_transitions),
           "num_trajectories": int(num_trajectories)}
 
 

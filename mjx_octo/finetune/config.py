@@ -62,6 +62,9 @@ class FinetuneConfig:
   pretrained: str | None = None  # official/our checkpoint dir; the action head is swapped
   instruction: str = "reach the green target"  # the language task (T5-embedded once)
   cameras: tuple[str, ...] = ("primary", "wrist")  # primary = the overhead camera
+  # Low-dim robot state as an extra input (octo's "proprio", a LowdimObsTokenizer): "qpos" (the
+  # 7 joint angles) or "qpos_qvel" (+ the 7 joint velocities); "none" = images only, the seed's.
+  proprio: Literal["none", "qpos", "qpos_qvel"] = "none"
   # --- sampling
   window: int = 2  # observation frames per example: the current one plus window-1 history
   action_horizon: int = 4  # action chunk length
@@ -136,6 +139,8 @@ class FinetuneConfig:
          f"--eval-num-samples must be >= 1 (got {self.eval_num_samples})"),
         (self.sampler in SAMPLERS,
          f"--sampler must be one of {', '.join(SAMPLERS)} (got {self.sampler!r})"),
+        (self.proprio in ("none", "qpos", "qpos_qvel"),
+         f"--proprio must be none, qpos or qpos_qvel (got {self.proprio!r})"),
         (len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
          f"--cameras must name distinct cameras (got {self.cameras})"),
         (0.0 < self.device_memory_fraction <= 1.0,

@@ -31,6 +31,11 @@ from mjx_octo.finetune.parallel import put_replicated
 
 NORM_EPS = 1e-8  # octo's: (a - mean) / (std + eps)
 
+# --proprio: the leading columns of the dataset's ``state`` (the env observation: qpos(7),
+# qvel(7), fingertip, target) that the model reads as its low-dim "proprio" input. Only robot
+# state: the target's position stays something the model must see in the images.
+PROPRIO_DIMS = {"none": 0, "qpos": 7, "qpos_qvel": 14}
+
 
 @dataclasses.dataclass(frozen=True)
 class DemoArrays:
@@ -41,6 +46,12 @@ class DemoArrays:
   episode_starts: np.ndarray  # (E,) first frame of each episode
   episode_lengths: np.ndarray  # (E,) frames per episode
   action_stats: Mapping[str, np.ndarray]  # mean, std, min, max, p01, p99: (A,) each
+  proprio: np.ndarray | None = None  # (F, P) float32 robot state (--proprio), None = images only
+  proprio_stats: Mapping[str, np.ndarray] | None = None  # the same keys, (P,) each
+
+  @property
+  def proprio_dim(self) -> int:
+    return 0 if self.proprio is None else int(self.proprio.shape[1])
 
   @property
   def num_frames(self) -> int:
@@ -61,8 +72,11 @@ class DemoArrays:
 DATASET_CAMERA = {"primary": "overhead", "wrist": "wrist"}
 
 
-def from_dataset(ds: Any, cameras: Sequence[str]) -> DemoArrays:
-  """A loaded ``mjx_octo.dataset.Dataset`` as ``DemoArrays`` for the model's cameras."""
+def from_dataset(ds: Any, cameras: Sequence[str], proprio: str = "none") -> DemoArrays:
+  """A loaded ``mjx_octo.dataset.Dataset`` as ``DemoArrays`` for the model's cameras (and,
+  with ``proprio``, the leading ``PROPRIO_DIMS[proprio]`` columns of its ``state``)."""
+  if proprio not in PROPRIO_DIMS:
+    raise ValueError(f"--proprio {proprio!r}: expected one of {', '.join(PROPRIO_DIMS)}")
   images = {}
   for cam in cameras:
     name = DATASET_CAMERA.get(cam, cam)
@@ -70,8 +84,18 @@ def from_dataset(ds: Any, cameras: Sequence[str]) -> DemoArrays:
       raise ValueError(f"{ds.path}: --cameras wants {cam!r} (dataset camera {name!r}), but the "
                        f"dataset has cameras {sorted(ds.cameras)}")
     images[f"image_{cam}"] = ds.images(name)
+  low, low_stats = None, None
+  dims = PROPRIO_DIMS[proprio]
+  if dims:
+    state = ds["state"]
+    if state.ndim != 2 or state.shape[1] < dims:
+      raise ValueError(f"{ds.path}: --proprio {proprio} reads the first {dims} columns of "
+                       f"state.npy, which is {tuple(state.shape)}")
+    low = np.ascontiguousarray(state[:, :dims], np.float32)
+    low_stats = {k: v[:dims] for k, v in ds.stats("state").items()}
   return DemoArrays(images=images, actions=ds["action"], episode_starts=ds.episode_starts,
-                    episode_lengths=ds.episode_lengths, action_stats=ds.stats("action"))
+                    episode_lengths=ds.episode_lengths, action_stats=ds.stats("action"),
+                    proprio=low, proprio_stats=low_stats)
 
 
 class FrameIndex(NamedTuple):
@@ -88,6 +112,7 @@ class DeviceData(NamedTuple):
   index: FrameIndex
   actions: jax.Array  # (F, A) float32, normalised
   images: dict[str, jax.Array]  # "image_primary" -> (F, H, W, 3) uint8
+  proprio: jax.Array | None = None  # (F, P) float32, normalised; None = images only
 
 
 class WindowIndex(NamedTuple):
@@ -126,6 +151,18 @@ def normalize_actions(actions: np.ndarray, mean: np.ndarray, std: np.ndarray) ->
   return ((np.asarray(actions, np.float32) - mean) / (std + NORM_EPS)).astype(np.float32)
 
 
+def proprio_norm(stats: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+  """(mean, std) the proprio input is normalised with, in training and at eval; a column
+  that never moved in the demos (std ~ 0) is only centred, not blown up."""
+  mean = np.asarray(stats["mean"], np.float32)
+  std = np.asarray(stats["std"], np.float32)
+  return mean, np.where(std > 1e-6, std, 1.0).astype(np.float32)
+
+
+def normalize_proprio(x: np.ndarray, norm: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+  return ((np.asarray(x, np.float32) - norm[0]) / norm[1]).astype(np.float32)
+
+
 def sample_window_index(key: jax.Array, index: FrameIndex, batch_size: int, window: int,
                         horizon: int) -> WindowIndex:
   """Draw ``batch_size`` windows; a pure function of ``key`` (the same on any device count)."""
@@ -158,8 +195,11 @@ def assemble_batch(data: DeviceData, wi: WindowIndex,
                        "mode) and no gathered images were passed")
     images = {k: v[wi.obs] for k, v in data.images.items()}
   obs = dict(images)
+  if data.proprio is not None:
+    obs["proprio"] = data.proprio[wi.obs]  # (B, W, P): the window's frames, as the images
   obs["timestep_pad_mask"] = wi.timestep_pad_mask
-  obs["pad_mask_dict"] = {k: jnp.ones(wi.obs.shape, bool) for k in images}
+  obs["pad_mask_dict"] = {k: jnp.ones(wi.obs.shape, bool) for k in obs
+                          if k != "timestep_pad_mask"}
   actions = data.actions[wi.act]  # (B, W, H, A)
   apm = jnp.broadcast_to(wi.action_pad_mask[..., None], actions.shape)
   return {"observation": obs, "action": actions, "action_pad_mask": apm}
@@ -199,13 +239,21 @@ def images_fit_on_device(nbytes: int, fraction: float) -> tuple[bool, str]:
 
 
 def place_data(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray,
-               replicated: jax.sharding.Sharding, images_on_device: bool) -> DeviceData:
+               replicated: jax.sharding.Sharding, images_on_device: bool,
+               proprio: tuple[np.ndarray, np.ndarray] | None = None) -> DeviceData:
+  """The step's data on the device; ``proprio`` is the (mean, std) of ``proprio_norm``, needed
+  when ``arrays`` carry proprio (small: always on the device, even in host-prefetch mode)."""
   idx = frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)
   index = FrameIndex(*(put_replicated(idx[k], replicated) for k in FrameIndex._fields))
   actions = put_replicated(normalize_actions(arrays.actions, mean, std), replicated)
   images = ({k: put_replicated(v, replicated) for k, v in arrays.images.items()}
             if images_on_device else {})
-  return DeviceData(index, actions, images)
+  low = None
+  if arrays.proprio is not None:
+    if proprio is None:
+      raise ValueError("place_data: the arrays carry proprio but no normalisation was given")
+    low = put_replicated(normalize_proprio(arrays.proprio, proprio), replicated)
+  return DeviceData(index, actions, images, low)
 
 
 # ---------------------------------------------------------------- host prefetch

@@ -73,26 +73,27 @@ def _sample_chunk(module, params, obs, tasks, key, clip_x0, num_samples: int = 1
 
 
 def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
-                 clip_x0: float | None, num_samples: int = 1):
-  cache_key = (id(module), window, k, cams, clip_x0, num_samples)
+                 clip_x0: float | None, num_samples: int = 1, proprio_dim: int = 0):
+  cache_key = (id(module), window, k, cams, clip_x0, num_samples, proprio_dim)
   hit = _PROGRAMS.get(cache_key)
   if hit is not None and hit[0] is module:
     return hit[1]
 
-  def act(params, tasks, stats, carry, images, key):
+  def act(params, tasks, stats, carry, images, state, key):
     t = carry["t"]
     sizes = {c: carry["hist"][c].shape[2:] for c in cams}  # the model's (H, W, 3)
-    images = resize_cameras(images, sizes)
+    inputs = dict(resize_cameras(images, sizes))
+    if proprio_dim:  # the env obs' leading columns, normalised as in training
+      inputs["proprio"] = (state[:, :proprio_dim] - stats["proprio_mean"]) / stats["proprio_std"]
     hist = {}
-    for cam in cams:
-      img = images[cam]
-      rolled = jnp.concatenate([carry["hist"][cam][:, 1:], img[:, None]], axis=1)
-      fresh = jnp.broadcast_to(img[:, None], rolled.shape)
-      hist[cam] = jnp.where(t == 0, fresh, rolled)
+    for name, x in inputs.items():
+      rolled = jnp.concatenate([carry["hist"][name][:, 1:], x[:, None]], axis=1)
+      fresh = jnp.broadcast_to(x[:, None], rolled.shape)
+      hist[name] = jnp.where(t == 0, fresh, rolled)
     n = next(iter(images.values())).shape[0]
     tpm = jnp.broadcast_to(jnp.arange(window)[None] >= (window - 1 - t), (n, window))
     obs = {**hist, "timestep_pad_mask": tpm,
-           "pad_mask_dict": {c: jnp.ones((n, window), bool) for c in cams}}
+           "pad_mask_dict": {c: jnp.ones((n, window), bool) for c in hist}}
     tasks_n = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape[1:]), tasks)
 
     def plan(_):
@@ -129,7 +130,8 @@ class OctoPolicy:
                image_shapes: Mapping[str, Sequence[int]], actions_per_chunk: int = 1,
                sampler: str = "clip-x0", max_action: float = 5.0, num_samples: int = 1,
                name: str = "octo", info: Mapping[str, Any] | None = None,
-               render: Mapping[str, Any] | None = None):
+               render: Mapping[str, Any] | None = None, proprio_dim: int = 0,
+               proprio_norm: tuple[Any, Any] | None = None):
     if not 1 <= actions_per_chunk <= action_horizon:
       raise ValueError(f"OctoPolicy: actions_per_chunk must be in [1, {action_horizon}], got "
                        f"{actions_per_chunk} (--actions-per-chunk)")
@@ -151,18 +153,31 @@ class OctoPolicy:
                        f"head's action_dim {self.action_dim}")
     self.stats = {"mean": jnp.asarray(mean), "std": jnp.asarray(std),
                   "scale": jnp.asarray(action_scale(), jnp.float32)}
+    self.proprio_dim = int(proprio_dim)
+    if self.proprio_dim:
+      if proprio_norm is None:
+        raise ValueError("OctoPolicy: a proprio input needs its (mean, std) normalisation")
+      p_mean, p_std = (np.asarray(x, np.float32).reshape(-1) for x in proprio_norm)
+      if p_mean.shape != (self.proprio_dim,) or p_std.shape != (self.proprio_dim,):
+        raise ValueError(f"OctoPolicy: proprio stats {p_mean.shape}/{p_std.shape} do not match "
+                         f"the model's {self.proprio_dim}-dim proprio input")
+      self.stats.update(proprio_mean=jnp.asarray(p_mean), proprio_std=jnp.asarray(p_std))
     cams = ["overhead" if c == "image_primary" else c.removeprefix("image_")
             for c in self.image_shapes]
+    if self.proprio_dim:
+      cams.append(f"proprio({self.proprio_dim})")
     self.info = {"params": _param_count(params), "input": "+".join(cams), "training": "",
                  "sampler": sampler, **({"num_samples": self.num_samples} if self.num_samples > 1
                                         else {}), **dict(info or {})}
     self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)),
-                             clip_x0, self.num_samples)
+                             clip_x0, self.num_samples, self.proprio_dim)
     self._resize_logged: set[str] = set()
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
     hist = {c: jnp.zeros((num_envs, self.window, *s), jnp.uint8)
             for c, s in self.image_shapes.items()}
+    if self.proprio_dim:
+      hist["proprio"] = jnp.zeros((num_envs, self.window, self.proprio_dim), jnp.float32)
     return {"hist": hist, "t": jnp.zeros((), jnp.int32),
             "chunk": jnp.zeros((num_envs, self.horizon, self.action_dim), jnp.float32)}
 
@@ -181,7 +196,13 @@ class OctoPolicy:
           log.info("OctoPolicy: %s (resized in the jitted call, as in training)",
                    describe(cam, frames, shape, source="rendered"))
       images[cam] = jnp.asarray(img, jnp.uint8)
-    return self._act(self.params, self.tasks, self.stats, carry, images, key)
+    state = None
+    if self.proprio_dim:
+      if "state" not in obs:
+        raise KeyError(f"OctoPolicy: obs lacks 'state' (has {sorted(obs)}); the model reads "
+                       f"{self.proprio_dim} proprio dims from it")
+      state = jnp.asarray(obs["state"], jnp.float32)
+    return self._act(self.params, self.tasks, self.stats, carry, images, state, key)
 
 
 def _param_count(params: Any) -> int:
@@ -242,6 +263,32 @@ def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.nda
   return np.asarray(act["mean"], np.float32), np.asarray(act["std"], np.float32)
 
 
+def proprio_of(model: Any) -> tuple[int, tuple[np.ndarray, np.ndarray] | None]:
+  """(dims, (mean, std)) of the model's proprio input; (0, None) for an images-only model.
+
+  The dims come from the example batch; that they are the env obs' leading columns, from the
+  run's ``finetune.proprio`` (``mjx_octo.finetune.data.PROPRIO_DIMS``)."""
+  from mjx_octo.finetune.data import PROPRIO_DIMS, proprio_norm
+
+  low = model.example_batch["observation"].get("proprio")
+  if low is None:
+    return 0, None
+  dims = int(np.shape(low)[-1])
+  name = dict(model.config.get("finetune", {})).get("proprio")
+  if PROPRIO_DIMS.get(name) != dims:
+    raise ValueError(f"OctoPolicy: the model reads a {dims}-dim 'proprio' input, but its config's "
+                     f"finetune.proprio is {name!r}, so which env state it is is unknown (ours "
+                     f"are {PROPRIO_DIMS})")
+  stats = model.dataset_statistics
+  if stats is not None and "proprio" not in stats:
+    names = [k for k, v in stats.items() if isinstance(v, Mapping) and "proprio" in v]
+    stats = stats[names[0]] if len(names) == 1 else None
+  if stats is None or "proprio" not in stats:
+    raise ValueError("OctoPolicy: the model reads 'proprio' but its dataset_statistics have no "
+                     "'proprio' entry to normalise it with")
+  return dims, proprio_norm(stats["proprio"])
+
+
 def render_look(config: Mapping[str, Any]) -> dict[str, Any] | None:
   """The training frames' look from a finetuned config; None (renderer defaults) otherwise."""
   ft = config.get("finetune")
@@ -264,13 +311,15 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
   mean, std = action_stats_of(model.dataset_statistics if stats is None else stats,
                               "OctoPolicy") if not isinstance(stats, tuple) else stats
   window = int(np.shape(model.example_batch["observation"]["timestep_pad_mask"])[1])
+  low_dims, low_norm = proprio_of(model)
   return OctoPolicy(model.module, model.params if params is None else params,
                     make_tasks(model, instruction_of(cfg)) if tasks is None else tasks,
                     mean, std, window=window, action_horizon=int(head.get("action_horizon", 1)),
                     action_dim=int(head.get("action_dim", 7)),
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
                     sampler=sampler, max_action=float(head.get("max_action", 5.0)),
-                    num_samples=num_samples, name=name, info=info, render=render_look(cfg))
+                    num_samples=num_samples, name=name, info=info, render=render_look(cfg),
+                    proprio_dim=low_dims, proprio_norm=low_norm)
 
 
 # ------------------------------------------------------------------- loaders

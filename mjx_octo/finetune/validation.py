@@ -26,7 +26,7 @@ from jax.sharding import Mesh
 from mjx_octo.finetune import parallel
 from mjx_octo.finetune.data import (DemoArrays, DeviceData, FrameIndex, assemble_batch,
                                     frame_index, gather_frames, normalize_actions,
-                                    window_index_at)
+                                    normalize_proprio, window_index_at)
 from mjx_octo.finetune.optim import merge_frozen
 from mjx_octo.finetune.resize import resize_cameras
 from mjx_octo.finetune.step import broadcast_tasks, octo_loss
@@ -82,8 +82,11 @@ class ValSet:
 
 
 def make_val_set(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray, *, num_windows: int,
-                 batch_size: int, window: int, horizon: int, mesh: Mesh, source: str) -> ValSet:
-  """Gather the val windows once, on the host (they never change), and place them."""
+                 batch_size: int, window: int, horizon: int, mesh: Mesh, source: str,
+                 proprio: tuple[np.ndarray, np.ndarray] | None = None) -> ValSet:
+  """Gather the val windows once, on the host (they never change), and place them.
+
+  ``proprio`` is the training run's (mean, std): val proprio is normalised as the train's."""
   idx = frame_index(arrays.episode_starts, arrays.episode_lengths, arrays.num_frames)
   index = FrameIndex(*(jnp.asarray(idx[k]) for k in FrameIndex._fields))
   t = val_frames(idx["frames"], num_windows, batch_size)
@@ -91,7 +94,12 @@ def make_val_set(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray, *, num_w
   obs = np.asarray(wi.obs)
   images = {k: gather_frames(arr, obs) for k, arr in arrays.images.items()}
   actions = normalize_actions(arrays.actions, mean, std)
-  host = DeviceData(index=None, actions=actions, images={})
+  low = None
+  if arrays.proprio is not None:
+    if proprio is None:
+      raise ValueError("make_val_set: the val arrays carry proprio but no normalisation was given")
+    low = normalize_proprio(arrays.proprio, proprio)
+  host = DeviceData(index=None, actions=actions, images={}, proprio=low)
   batch = jax.device_get(assemble_batch(host, jax.tree.map(np.asarray, wi), images))
   chunks = len(t) // batch_size
   batch = jax.tree.map(lambda x: np.asarray(x).reshape((chunks, batch_size) + x.shape[1:]),
