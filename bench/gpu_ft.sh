@@ -3,7 +3,8 @@
 # 570-s call ends there (2026-12-20); its later stages (seeds 1-3, so 1024 episodes, issue 6's
 # throughput count; the sampler ablations) run only with a longer DEADLINE, and
 # bench/gpu_ft_more.sh runs Octo's evals, the zero-shot row and the ablations in a second call on
-# the warm machine (with FT_SECS=315, for the recipe's 25K steps, this call ends at the teacher).
+# the warm machine (with FT_SECS=370, for the recipe's 25K steps, this call ends at the teacher;
+# 315 s reached step 22050 on 2026-12-20: the first step's ~30-s compile counts as training).
 # Stages run in order of worth, so a short lease (DEADLINE) still gets the headline.
 # Usage on the device:  source bench/device_env.sh && FT_SECS=120 bash bench/gpu_ft.sh
 # (DEADLINE 570 holds the demos, FT_SECS + 130 s of finetuning, the teacher's eval and Octo's on

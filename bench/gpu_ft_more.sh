@@ -4,7 +4,8 @@
 # issue 6's throughput count, one pooled row), Octo zero-shot on seed 0 (the run's exported
 # backbone with an untrained head, as in the README pipeline), then the official-sampler and
 # 16-sample ablations as far as DEADLINE reaches; then the seed's table with gpu_ft.sh's teacher.
-# For the recipe's 25K steps, give gpu_ft.sh FT_SECS=315 (80 steps/s for octo-small on an H200):
+# For the recipe's 25K steps, give gpu_ft.sh FT_SECS=370 (octo-small on an H200: ~30 s of compile
+# in the first call, then ~79 steps/s; 315 s reached step 22050 on 2026-12-20):
 # that call then ends after the teacher's eval, and this one does Octo's.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_ft_more.sh
 set -u
