@@ -229,6 +229,7 @@ def test_collect_demos_end_to_end(tmp_path):
   assert ds.images("overhead").shape == (15, 256, 256, 3) and ds.images("wrist").shape == (15, 128, 128, 3)
   assert ds.meta["provenance"]["seed"] == 1 and ds.meta["provenance"]["deterministic"] is False
   assert ds.meta["provenance"]["action_noise"] == 0.0
+  assert ds.meta["provenance"]["reset_stream"] == 2  # not the eval's stream 0 (docs/DATASET.md)
   # the look an eval must reproduce; a dataset without the record means the defaults
   from mjx_octo.dataset.format import render_settings
   assert render_settings(ds.meta) == render_settings({}) == {"shadows": False, "offsamples": None}

@@ -36,9 +36,21 @@ def make_arrays(lengths=LENGTHS, hw=8, action_dim=7, seed=0) -> D.DemoArrays:
                                     "std": np.ones(action_dim, np.float32)})
 
 
+def with_proprio(arrays, seed=3) -> D.DemoArrays:
+  """``arrays`` plus a (F, 7) proprio whose column 0 is the frame id and column 6 constant."""
+  n = arrays.num_frames
+  low = np.random.default_rng(seed).normal(size=(n, 7)).astype(np.float32)
+  low[:, 0] = np.arange(n)
+  low[:, 6] = 0.25  # a joint the demos never moved
+  return dataclasses.replace(arrays, proprio=low,
+                             proprio_stats={"mean": low.mean(0), "std": low.std(0)})
+
+
 def place(arrays, on_device=True):
   rep = parallel.replicated(parallel.make_mesh(jax.devices()[:1]))
-  return D.place_data(arrays, np.zeros(7, np.float32), np.ones(7, np.float32), rep, on_device)
+  norm = D.proprio_norm(arrays.proprio_stats) if arrays.proprio is not None else None
+  return D.place_data(arrays, np.zeros(7, np.float32), np.ones(7, np.float32), rep, on_device,
+                      proprio=norm)
 
 
 def test_frame_index_and_errors():
@@ -90,13 +102,8 @@ def test_windows_chunks_and_padding():
 def test_proprio_windows_follow_the_images_and_are_normalised():
   """--proprio: the window's state rows ride with its images (same padding), normalised by the
   dataset's mean/std; a column that never moved is centred, not divided by ~0."""
-  arrays = make_arrays()
-  n = arrays.num_frames
-  low = np.random.default_rng(3).normal(size=(n, 7)).astype(np.float32)
-  low[:, 0] = np.arange(n)
-  low[:, 6] = 0.25  # a joint the demos never moved
-  stats = {"mean": low.mean(0), "std": low.std(0)}
-  arrays = dataclasses.replace(arrays, proprio=low, proprio_stats=stats)
+  arrays = with_proprio(make_arrays())
+  low, stats = arrays.proprio, arrays.proprio_stats
   norm = D.proprio_norm(stats)
   assert norm[1][6] == 1.0 and np.all(norm[1][:6] == stats["std"][:6])
   rep = parallel.replicated(parallel.make_mesh(jax.devices()[:1]))
@@ -116,6 +123,16 @@ def test_proprio_windows_follow_the_images_and_are_normalised():
   # without proprio the batch has no such key (an images-only model's inputs are unchanged)
   plain = jax.device_get(D.assemble_batch(place(make_arrays()), wi))["observation"]
   assert "proprio" not in plain and "proprio" not in plain["pad_mask_dict"]
+  # the fixed val windows carry it too, normalised with the training run's statistics
+  from mjx_octo.finetune.validation import make_val_set
+  mesh = parallel.make_mesh(jax.devices()[:1])
+  kw = dict(num_windows=8, batch_size=4, window=3, horizon=4, mesh=mesh, source="test")
+  with pytest.raises(ValueError, match="no normalisation"):
+    make_val_set(arrays, np.zeros(7), np.ones(7), **kw)
+  val = jax.device_get(make_val_set(arrays, np.zeros(7), np.ones(7), proprio=norm, **kw).batch)
+  vframes = val["observation"]["image_primary"][..., 0, 0, 0].astype(int)  # (C, B, W)
+  np.testing.assert_allclose(val["observation"]["proprio"], (low[vframes] - norm[0]) / norm[1],
+                             rtol=1e-6)
 
 
 def test_from_dataset_proprio_columns_and_errors(tmp_path):
@@ -149,7 +166,7 @@ def test_sampling_is_a_function_of_seed_and_step():
 
 
 def test_host_prefetch_gives_the_same_batches():
-  arrays = make_arrays()
+  arrays = with_proprio(make_arrays())  # proprio stays on the device in both modes
   dev, host = place(arrays, True), place(arrays, False)
   assert host.images == {}
   mesh = parallel.make_mesh(jax.devices()[:1])
@@ -165,6 +182,7 @@ def test_host_prefetch_gives_the_same_batches():
         wi = sample(first + j)
         a = jax.device_get(D.assemble_batch(dev, wi))
         b = jax.device_get(D.assemble_batch(host, wi, {k: v[j] for k, v in imgs.items()}))
+        assert "proprio" in a["observation"] and "proprio" in b["observation"]
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
           np.testing.assert_array_equal(x, y)
   finally:

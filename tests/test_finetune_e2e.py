@@ -172,7 +172,7 @@ def test_policy_proprio_window_from_the_env_state():
     state[:, 7:] = 99.0  # qvel and the rest: not read with qpos
     return {"state": state, "image_primary": np.zeros((2, 4, 4, 3), np.uint8)}
 
-  # actions in env units; a std of 10 keeps them unclipped: env = norm * 10 / 0.1 / 1000
+  # an action std of 1e-3 keeps the env actions unclipped: env action = norm * 1e-3 / 0.1
   pol = OctoPolicy(ProprioModule(), {}, {}, np.zeros(7), np.full(7, 1e-3), window=2,
                    action_horizon=4, action_dim=7, image_shapes=shapes, actions_per_chunk=2,
                    proprio_dim=7, proprio_norm=(p_mean, p_std))

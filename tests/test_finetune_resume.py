@@ -230,3 +230,10 @@ def test_proprio_run_exports_its_stats_and_its_policy_reads_the_state(work, stra
   np.testing.assert_array_equal(act(s1), act(s3))
   with pytest.raises(SystemExit, match="checkpoint has proprio='none' but this run has 'qpos'"):
     octo_ft.main(args(work, "straight", proprio="qpos", **{"num-steps": 8}))
+  # a checkpoint from before the key existed was images only, and is compared as such
+  with pytest.raises(C.CheckpointMismatch, match="proprio='none'"):
+    C.check_meta({"action_dim": 7}, {"action_dim": 7, "proprio": "qpos"}, "ckpt")
+  assert C.check_meta({"action_dim": 7}, {"action_dim": 7, "proprio": "none"}, "ckpt") == []
+  # --pretrained from this export with another proprio width: named before anything is built
+  with pytest.raises(SystemExit, match=r"proprio input is 7-dim but --proprio qpos_qvel gives 14"):
+    octo_ft.main(args(work, tmp_path / "p14", pretrained=export, proprio="qpos_qvel"))

@@ -61,6 +61,9 @@ TABLE_COLUMNS = ("variant", "demos (episodes, frames, mode)", "final train loss"
                  "success ± 95% CI", "mean steps")
 VAL_COLUMN = "held-out loss"  # after the train loss, when the finetunes logged val_loss
 VAL_SEED_OFFSET = 7919  # the held-out demos' seed is demo_seed + this: targets no variant trains on
+# Part of every dataset's cache key; bumped when collect_demos draws other episodes for the same
+# flags, so an --out holding older datasets is not reused (2: demos' own reset stream, 2026-12-20).
+DEMO_EPISODES_VERSION = 2
 
 Overrides = tyro.conf.Suppress[dict[str, Any]]
 
@@ -254,6 +257,7 @@ def demos_key(cfg: FindingsConfig, demos: Mapping[str, Any]) -> tuple[str, str]:
   """(cache key, dir name) of a dataset: variants with equal keys share one dataset."""
   data = {k: v for k, v in demos.items() if k not in DEMOS_OPERATIONAL}
   data["teacher"] = str(Path(teacher_dir(cfg)).resolve())
+  data["episodes_version"] = DEMO_EPISODES_VERSION
   key = json.dumps(data, sort_keys=True, default=str)
   mode = "det" if demos.get("deterministic") else "stoch"
   name = (f"n{demos.get('num_episodes')}_{mode}_seed{demos.get('seed')}_"

@@ -121,8 +121,6 @@ def model_config_for(cfg: FinetuneConfig, base: Mapping[str, Any], arrays: data_
   elif any(kept[n].get("kwargs", {}).get("obs_keys") != ["proprio"] for n in low):
     raise InputMismatch(f"{where}: the model's low-dim tokenizers {sorted(low)} read other keys "
                         "than ['proprio']; --proprio feeds only 'proprio'")
-  if cfg.proprio != "none" and arrays.proprio is None:
-    raise InputMismatch(f"{where}: --proprio {cfg.proprio} but the arrays carry no proprio")
   model["observation_tokenizers"] = kept
   read = {k for keys in _tokenizer_cameras(model).values() for k in keys}
   missing = sorted(read - set(arrays.images))
@@ -236,6 +234,12 @@ def build_model(cfg: FinetuneConfig, arrays: data_lib.DemoArrays, dtype: Any,
     pre_config = octo_ckpt.read_config(cfg.pretrained)
     pre_batch = octo_ckpt.read_example_batch(cfg.pretrained)
     check_pretrained_cameras(pre_batch, arrays, where)
+    pre_low = pre_batch.get("observation", {}).get("proprio")
+    if pre_low is not None and arrays.proprio is not None and \
+        int(np.shape(pre_low)[-1]) != arrays.proprio_dim:
+      raise InputMismatch(f"{where}: the checkpoint's proprio input is {np.shape(pre_low)[-1]}-dim "
+                          f"but --proprio {cfg.proprio} gives {arrays.proprio_dim}; pick the "
+                          "--proprio it was trained with, or none")
     config = model_config_for(cfg, pre_config, arrays, where,
                               model_input_shapes(cfg, pre_config, pre_batch))
     batch = make_example_batch(config, window_size=cfg.window, lowdim_dims=lowdim_dims(arrays))

@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 # Keys of ``meta`` that must match for a resume (the rest are reported when they differ).
 STRUCTURAL_KEYS = ("action_dim", "action_horizon", "window", "cameras", "image_shapes", "model",
                    "proprio")
+# What a checkpoint that predates a structural key had: it is compared as that, not skipped.
+STRUCTURAL_DEFAULTS = {"proprio": "none"}
 
 
 class CheckpointMismatch(ValueError):
@@ -114,6 +116,7 @@ class Checkpointer:
 
 def check_meta(saved: Mapping[str, Any], current: Mapping[str, Any], where: str) -> list[str]:
   """Raise on structural mismatches; return notes on other differences."""
+  saved = {**{k: v for k, v in STRUCTURAL_DEFAULTS.items() if k in current}, **saved}
   for key in STRUCTURAL_KEYS:
     if key in current and key in saved and _norm(saved[key]) != _norm(current[key]):
       raise CheckpointMismatch(
