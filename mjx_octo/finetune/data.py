@@ -159,8 +159,14 @@ def proprio_norm(stats: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
   return mean, np.where(std > 1e-6, std, 1.0).astype(np.float32)
 
 
-def normalize_proprio(x: np.ndarray, norm: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-  return ((np.asarray(x, np.float32) - norm[0]) / norm[1]).astype(np.float32)
+def normalized_proprio(arrays: DemoArrays, norm: tuple[np.ndarray, np.ndarray] | None,
+                       where: str) -> np.ndarray | None:
+  """``arrays.proprio`` normalised with ``norm`` (``proprio_norm``'s); None for images only."""
+  if arrays.proprio is None:
+    return None
+  if norm is None:
+    raise ValueError(f"{where}: the arrays carry proprio but no normalisation was given")
+  return ((np.asarray(arrays.proprio, np.float32) - norm[0]) / norm[1]).astype(np.float32)
 
 
 def sample_window_index(key: jax.Array, index: FrameIndex, batch_size: int, window: int,
@@ -248,12 +254,9 @@ def place_data(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray,
   actions = put_replicated(normalize_actions(arrays.actions, mean, std), replicated)
   images = ({k: put_replicated(v, replicated) for k, v in arrays.images.items()}
             if images_on_device else {})
-  low = None
-  if arrays.proprio is not None:
-    if proprio is None:
-      raise ValueError("place_data: the arrays carry proprio but no normalisation was given")
-    low = put_replicated(normalize_proprio(arrays.proprio, proprio), replicated)
-  return DeviceData(index, actions, images, low)
+  low = normalized_proprio(arrays, proprio, "place_data")
+  return DeviceData(index, actions, images,
+                    None if low is None else put_replicated(low, replicated))
 
 
 # ---------------------------------------------------------------- host prefetch

@@ -250,16 +250,22 @@ def head_kwargs(config: Mapping[str, Any]) -> dict[str, Any]:
   return dict(config["model"]["heads"]["action"].get("kwargs", {}))
 
 
+def _stats_entry(stats: Mapping[str, Any], key: str) -> tuple[Mapping[str, Any] | None, list[str]]:
+  """(``stats[key]``, []) in our layout, or from the one dataset of octo's ({name: {key: ...}});
+  (None, the datasets that have it) when there is none or more than one."""
+  if key in stats:
+    return stats[key], []
+  names = [k for k, v in stats.items() if isinstance(v, Mapping) and key in v]
+  return (stats[names[0]][key] if len(names) == 1 else None), names
+
+
 def action_stats_of(stats: Mapping[str, Any] | None, where: str) -> tuple[np.ndarray, np.ndarray]:
   """mean/std from ``dataset_statistics``: ours ({"action": ...}) or octo's ({name: {"action"}})."""
   if stats is None:
     raise ValueError(f"{where}: no dataset_statistics.json; cannot denormalise actions")
-  if "action" not in stats:
-    names = [k for k, v in stats.items() if isinstance(v, Mapping) and "action" in v]
-    if len(names) != 1:
-      raise ValueError(f"{where}: dataset_statistics has no 'action' entry (datasets: {names})")
-    stats = stats[names[0]]
-  act = stats["action"]
+  act, names = _stats_entry(stats, "action")
+  if act is None:
+    raise ValueError(f"{where}: dataset_statistics has no 'action' entry (datasets: {names})")
   return np.asarray(act["mean"], np.float32), np.asarray(act["std"], np.float32)
 
 
@@ -280,13 +286,11 @@ def proprio_of(model: Any) -> tuple[int, tuple[np.ndarray, np.ndarray] | None]:
                      f"finetune.proprio is {name!r}, so which env state it is is unknown (ours "
                      f"are {PROPRIO_DIMS})")
   stats = model.dataset_statistics
-  if stats is not None and "proprio" not in stats:
-    names = [k for k, v in stats.items() if isinstance(v, Mapping) and "proprio" in v]
-    stats = stats[names[0]] if len(names) == 1 else None
-  if stats is None or "proprio" not in stats:
+  entry = None if stats is None else _stats_entry(stats, "proprio")[0]
+  if entry is None:
     raise ValueError("OctoPolicy: the model reads 'proprio' but its dataset_statistics have no "
                      "'proprio' entry to normalise it with")
-  return dims, proprio_norm(stats["proprio"])
+  return dims, proprio_norm(entry)
 
 
 def render_look(config: Mapping[str, Any]) -> dict[str, Any] | None:

@@ -26,7 +26,7 @@ from jax.sharding import Mesh
 from mjx_octo.finetune import parallel
 from mjx_octo.finetune.data import (DemoArrays, DeviceData, FrameIndex, assemble_batch,
                                     frame_index, gather_frames, normalize_actions,
-                                    normalize_proprio, window_index_at)
+                                    normalized_proprio, window_index_at)
 from mjx_octo.finetune.optim import merge_frozen
 from mjx_octo.finetune.resize import resize_cameras
 from mjx_octo.finetune.step import broadcast_tasks, octo_loss
@@ -94,12 +94,8 @@ def make_val_set(arrays: DemoArrays, mean: np.ndarray, std: np.ndarray, *, num_w
   obs = np.asarray(wi.obs)
   images = {k: gather_frames(arr, obs) for k, arr in arrays.images.items()}
   actions = normalize_actions(arrays.actions, mean, std)
-  low = None
-  if arrays.proprio is not None:
-    if proprio is None:
-      raise ValueError("make_val_set: the val arrays carry proprio but no normalisation was given")
-    low = normalize_proprio(arrays.proprio, proprio)
-  host = DeviceData(index=None, actions=actions, images={}, proprio=low)
+  host = DeviceData(index=None, actions=actions, images={},
+                    proprio=normalized_proprio(arrays, proprio, "make_val_set"))
   batch = jax.device_get(assemble_batch(host, jax.tree.map(np.asarray, wi), images))
   chunks = len(t) // batch_size
   batch = jax.tree.map(lambda x: np.asarray(x).reshape((chunks, batch_size) + x.shape[1:]),
