@@ -37,7 +37,7 @@ stage eval_octo_more 330 python3 -m train.eval --policy octo --checkpoint $R/ft 
   --name "Octo finetuned"
 stage_octo_ablations $R/ft
 stage_octo_base 100 70
-done_evals=$(for d in eval_teacher eval_octo eval_octo_more eval_octo_k16 eval_octo_official; do
+done_evals=$(for d in eval_teacher eval_octo eval_octo_more eval_octo_k16 eval_octo_ensemble eval_octo_official; do
   [ -f $R/$d/summary.json ] && echo $R/$d; done)  # a skipped stage leaves no row
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack

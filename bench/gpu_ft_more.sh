@@ -26,8 +26,8 @@ stage eval_zero 150 python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" -
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
   --name "Octo zero-shot (untrained head)"
 stage_octo_ablations $FT
-done_evals=$(for d in /tmp/ft/eval_teacher $R/eval_octo_1024 $R/eval_zero $R/eval_octo_official \
-  $R/eval_octo_k16; do [ -f $d/summary.json ] && echo $d; done)
+done_evals=$(for d in /tmp/ft/eval_teacher $R/eval_octo_1024 $R/eval_zero $R/eval_octo_k16 \
+  $R/eval_octo_ensemble $R/eval_octo_official; do [ -f $d/summary.json ] && echo $d; done)
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack
 echo; echo "[gpu_ft_more] stages:"; cat $R/stages.txt

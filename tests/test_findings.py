@@ -152,9 +152,10 @@ def test_shipped_presets_plan(name):
     assert [s["demos"]["num_episodes"] for s in steps] == [100, 300, 1000, 3000]
   if name == "finding_cameras":
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
-  if name == "finding_dart":  # two datasets, the second executed with noise
-    assert steps[0]["demos_dir"] != steps[1]["demos_dir"]
-    assert steps[1]["demos_args"][steps[1]["demos_args"].index("--action-noise") + 1] == "0.3"
+  if name == "finding_dart":  # one dataset per noise level, executed with that noise
+    assert len({s["demos_dir"] for s in steps}) == 3
+    assert [s["demos_args"][s["demos_args"].index("--action-noise") + 1]
+            if "--action-noise" in s["demos_args"] else "0.0" for s in steps] == ["0.0", "0.3", "1.0"]
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [s["ft_args"][s["ft_args"].index("--proprio") + 1] for s in steps] == ["none", "qpos"]

@@ -114,6 +114,48 @@ def test_policy_history_window_chunks_and_units():
                image_shapes=shapes, sampler="ddim")
 
 
+def test_policy_temporal_ensemble_averages_the_chunks_predicting_now():
+  from mjx_octo.finetune.policy import OctoPolicy
+  shapes = {"image_primary": (4, 4, 3), "image_wrist": (2, 2, 3)}
+  std = np.full(7, 1e-5, np.float32)  # keeps the fake chunk values inside the env's [-1, 1]
+
+  def frames(t):
+    p = np.zeros((2, 4, 4, 3), np.uint8)
+    p[:, 0, 0, 0] = [t + 1, t + 11]
+    return {"state": np.zeros((2, 20), np.float32), "image_primary": p,
+            "image_wrist": np.zeros((2, 2, 2, 3), np.uint8)}
+
+  def units(a):  # env action -> the normalised head value
+    return np.asarray(a) * 0.1 / 1e-5
+
+  plain = OctoPolicy(FakeModule(), {}, {}, np.zeros(7), std, window=2, action_horizon=4,
+                     action_dim=7, image_shapes=shapes)
+  carry, chunks = plain.init_carry(2), []
+  for t in range(6):
+    carry, _ = plain.act(carry, frames(t), jax.random.PRNGKey(t))
+    chunks.append(np.asarray(carry["chunk"]))  # (env, horizon, dim): the chunk made at step t
+  for exp_weight in (0.0, 1.0):
+    pol = OctoPolicy(FakeModule(), {}, {}, np.zeros(7), std, window=2, action_horizon=4,
+                     action_dim=7, image_shapes=shapes, ensemble=exp_weight)
+    carry = pol.init_carry(2)
+    for t in range(6):
+      carry, a = pol.act(carry, frames(t), jax.random.PRNGKey(t))
+      made = list(range(max(0, t - 3), t + 1))  # oldest first: the chunks that cover step t
+      w = np.exp(-exp_weight * np.arange(len(made)))  # octo's: the oldest weighs 1
+      want = sum(wi * chunks[m][:, t - m, 0] for wi, m in zip(w, made)) / w.sum()
+      np.testing.assert_allclose(units(a)[:, 0], want, rtol=1e-4)
+    assert pol.info["ensemble_exp_weight"] == exp_weight
+  # at t = 0 only the fresh chunk exists: the ensemble acts as the plain policy does
+  c0, a0 = pol.act(pol.init_carry(2), frames(0), jax.random.PRNGKey(0))
+  np.testing.assert_allclose(units(a0)[:, 0], chunks[0][:, 0, 0], rtol=1e-4)
+  with pytest.raises(ValueError, match="--actions-per-chunk 1"):
+    OctoPolicy(FakeModule(), {}, {}, np.zeros(7), std, window=2, action_horizon=4, action_dim=7,
+               image_shapes=shapes, ensemble=0.0, actions_per_chunk=2)
+  with pytest.raises(ValueError, match="--ensemble-exp-weight"):
+    OctoPolicy(FakeModule(), {}, {}, np.zeros(7), std, window=2, action_horizon=4, action_dim=7,
+               image_shapes=shapes, ensemble=-1.0)
+
+
 class _NoisyHead:
   def predict_action(self, out, rng=None, train=False, clip_x0=None, sample_shape=()):
     n = out["obs"]["image_primary"].shape[0]  # tiny values: the env action stays unclipped

@@ -16,6 +16,7 @@ import dataclasses
 import datetime
 import importlib
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -38,6 +39,10 @@ class EvalConfig:
   actions_per_chunk: int = 1  # Octo: actions executed from each predicted chunk
   sampler: str = "clip-x0"  # Octo diffusion update: clip-x0 (predicted x0 clipped) | official
   num_samples: int = 1  # Octo: average this many denoised chunks per step (less sampling noise)
+  # Octo: temporal ensembling (octo's TemporalEnsembleWrapper): a chunk every step, the action the
+  # weighted mean of what the last action_horizon chunks predicted for this step
+  ensemble: bool = False
+  ensemble_exp_weight: float = 0.0  # with --ensemble: 0 = plain mean; > 0 weights older chunks more
   video_episodes: int = 4  # episodes in the MP4 (half failures when there are any); 0 = none
   video_fps: int = 20
   gl_backend: str = "osmesa"  # osmesa (CPU) or egl (GPU hosts)
@@ -146,9 +151,17 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   else:
     ckpts = [{"step": None, "checkpoint": cfg.checkpoint, "loss": None}]
 
+  if not cfg.ensemble and cfg.ensemble_exp_weight != 0.0:
+    raise SystemExit(f"--ensemble-exp-weight {cfg.ensemble_exp_weight} needs --ensemble")
+  if cfg.ensemble and cfg.actions_per_chunk != 1:
+    raise SystemExit(f"--ensemble samples a chunk every step; it cannot be combined with "
+                     f"--actions-per-chunk {cfg.actions_per_chunk}")
+  if not (math.isfinite(cfg.ensemble_exp_weight) and cfg.ensemble_exp_weight >= 0):
+    raise SystemExit(f"--ensemble-exp-weight must be a finite number >= 0, got "
+                     f"{cfg.ensemble_exp_weight}")
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
                  sampler=cfg.sampler, num_samples=cfg.num_samples,
-                 seed=seeds[0])
+                 ensemble=cfg.ensemble_exp_weight if cfg.ensemble else None, seed=seeds[0])
   renderer = None
   curve, records, results, policy = [], [], [], None
   try:
@@ -157,6 +170,9 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       if cfg.num_samples > 1 and not hasattr(policy, "num_samples"):
         raise SystemExit(f"--num-samples {cfg.num_samples}: --policy {cfg.policy} does not "
                          "sample diffusion chunks (Octo policies only)")
+      if cfg.ensemble and not hasattr(policy, "ensemble"):
+        raise SystemExit(f"--ensemble: --policy {cfg.policy} predicts no action chunks "
+                         "(Octo policies only)")
       last = i == len(ckpts) - 1
       needs_images = bool(policy.needs_images)
       if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):

@@ -34,7 +34,8 @@ class Policy(Protocol):
 
 
 # loader(checkpoint, **options) -> Policy. Options the eval CLI passes: deterministic (bool),
-# actions_per_chunk (int), sampler (str), num_samples (int), seed (int). A loader takes **_ so
+# actions_per_chunk (int), sampler (str), num_samples (int), ensemble (float | None: the
+# temporal ensemble's exp weight, None = off), seed (int). A loader takes **_ so
 # new options never break it.
 PolicyLoader = Callable[..., Policy]
 

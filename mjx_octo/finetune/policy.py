@@ -8,7 +8,9 @@ exactly as in training), run the transformer and the diffusion sampler (a ``lax.
 the update is ``SAMPLERS``, below),
 denormalise with the dataset's mean/std, and convert radians to env units
 (/ ACTION_SCALE, clipped to [-1, 1]). With ``actions_per_chunk = k`` a chunk is sampled
-every k steps and its actions are executed in turn. The program takes the params as an
+every k steps and its actions are executed in turn. With ``ensemble`` (octo's temporal
+ensembling) a chunk is sampled every step and the action executed is the weighted mean of what
+the last ``action_horizon`` chunks predicted for this step. The program takes the params as an
 argument and is cached per (module, shapes), so the evals during training and every
 checkpoint of a run share one compile.
 
@@ -72,9 +74,24 @@ def _sample_chunk(module, params, obs, tasks, key, clip_x0, num_samples: int = 1
   return module.apply({"params": params}, method=body)
 
 
+def ensemble_weights(horizon: int, t: jax.Array, exp_weight: float) -> jax.Array:
+  """(horizon,) weights of the chunks made 0..horizon-1 steps ago for the action at step t.
+
+  Chunks made before the episode (age > t) get 0. As in octo's TemporalEnsembleWrapper, the
+  oldest chunk gets weight 1 and each newer one exp(-exp_weight) times the one before: with
+  ``exp_weight`` > 0 older predictions dominate (smoother), 0 is a plain mean.
+  """
+  age = jnp.arange(horizon)
+  valid = age <= t
+  oldest = jnp.minimum(t, horizon - 1)
+  w = jnp.where(valid, jnp.exp(-exp_weight * (oldest - age).astype(jnp.float32)), 0.0)
+  return w / w.sum()
+
+
 def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
-                 clip_x0: float | None, num_samples: int = 1, proprio_dim: int = 0):
-  cache_key = (id(module), window, k, cams, clip_x0, num_samples, proprio_dim)
+                 clip_x0: float | None, num_samples: int = 1, proprio_dim: int = 0,
+                 ensemble: float | None = None):
+  cache_key = (id(module), window, k, cams, clip_x0, num_samples, proprio_dim, ensemble)
   hit = _PROGRAMS.get(cache_key)
   if hit is not None and hit[0] is module:
     return hit[1]
@@ -99,14 +116,25 @@ def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
     def plan(_):
       return _sample_chunk(module, params, obs, tasks_n, key, clip_x0, num_samples)
 
-    if k == 1:
+    new_carry = {"hist": hist, "t": t + 1}
+    if ensemble is not None:  # past[:, j] = the chunk made j steps ago; its entry j is for now
       chunk = plan(None)
+      horizon = chunk.shape[1]
+      past = jnp.concatenate([chunk[:, None], carry["past"][:, :-1]], axis=1)
+      now = past[:, jnp.arange(horizon), jnp.arange(horizon)]  # (N, horizon, action_dim)
+      w = ensemble_weights(horizon, t, ensemble)
+      a = jnp.einsum("j,nja->na", w, now)
+      new_carry.update(chunk=chunk, past=past)
     else:
-      chunk = jax.lax.cond(t % k == 0, plan, lambda _: carry["chunk"], None)
-    a = chunk[:, t % k]
+      if k == 1:
+        chunk = plan(None)
+      else:
+        chunk = jax.lax.cond(t % k == 0, plan, lambda _: carry["chunk"], None)
+      a = chunk[:, t % k]
+      new_carry["chunk"] = chunk
     rad = a * stats["std"] + stats["mean"]
     action = jnp.clip(rad / stats["scale"], -1.0, 1.0)
-    return {"hist": hist, "t": t + 1, "chunk": chunk}, action
+    return new_carry, action
 
   # The carry (N frame histories) is reused in place where the backend can donate.
   fn = jax.jit(act, donate_argnums=(3,) if jax.default_backend() != "cpu" else ())
@@ -131,10 +159,20 @@ class OctoPolicy:
                sampler: str = "clip-x0", max_action: float = 5.0, num_samples: int = 1,
                name: str = "octo", info: Mapping[str, Any] | None = None,
                render: Mapping[str, Any] | None = None, proprio_dim: int = 0,
-               proprio_norm: tuple[Any, Any] | None = None):
+               proprio_norm: tuple[Any, Any] | None = None, ensemble: float | None = None):
     if not 1 <= actions_per_chunk <= action_horizon:
       raise ValueError(f"OctoPolicy: actions_per_chunk must be in [1, {action_horizon}], got "
                        f"{actions_per_chunk} (--actions-per-chunk)")
+    if ensemble is not None:
+      ensemble = float(ensemble)
+      if not (np.isfinite(ensemble) and ensemble >= 0):
+        raise ValueError(f"OctoPolicy: the ensemble's exp weight must be a finite number >= 0, "
+                         f"got {ensemble} (--ensemble-exp-weight)")
+      if actions_per_chunk != 1:
+        raise ValueError(f"OctoPolicy: temporal ensembling samples a chunk every step, so it "
+                         f"needs --actions-per-chunk 1 (got {actions_per_chunk}); drop one of "
+                         f"--ensemble and --actions-per-chunk")
+    self.ensemble = ensemble
     self.name = name
     self.render_kwargs = dict(render or {})  # BatchRenderer kwargs of the training frames' look
     self.module, self.params = module, params
@@ -168,9 +206,11 @@ class OctoPolicy:
       cams.append(f"proprio({self.proprio_dim})")
     self.info = {"params": _param_count(params), "input": "+".join(cams), "training": "",
                  "sampler": sampler, **({"num_samples": self.num_samples} if self.num_samples > 1
-                                        else {}), **dict(info or {})}
+                                        else {}),
+                 **({"ensemble_exp_weight": ensemble} if ensemble is not None else {}),
+                 **dict(info or {})}
     self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)),
-                             clip_x0, self.num_samples, self.proprio_dim)
+                             clip_x0, self.num_samples, self.proprio_dim, self.ensemble)
     self._resize_logged: set[str] = set()
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
@@ -178,8 +218,12 @@ class OctoPolicy:
             for c, s in self.image_shapes.items()}
     if self.proprio_dim:
       hist["proprio"] = jnp.zeros((num_envs, self.window, self.proprio_dim), jnp.float32)
-    return {"hist": hist, "t": jnp.zeros((), jnp.int32),
-            "chunk": jnp.zeros((num_envs, self.horizon, self.action_dim), jnp.float32)}
+    carry = {"hist": hist, "t": jnp.zeros((), jnp.int32),
+             "chunk": jnp.zeros((num_envs, self.horizon, self.action_dim), jnp.float32)}
+    if self.ensemble is not None:
+      carry["past"] = jnp.zeros((num_envs, self.horizon, self.horizon, self.action_dim),
+                                jnp.float32)
+    return carry
 
   def act(self, carry: Any, obs: Mapping[str, Any], key: jax.Array) -> tuple[Any, jax.Array]:
     images = {}
@@ -308,7 +352,8 @@ def render_look(config: Mapping[str, Any]) -> dict[str, Any] | None:
 def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int = 1,
                       sampler: str = "clip-x0", num_samples: int = 1,
                       tasks: Mapping[str, Any] | None = None, stats: Any = None,
-                      name: str = "octo", info: Mapping[str, Any] | None = None) -> OctoPolicy:
+                      name: str = "octo", info: Mapping[str, Any] | None = None,
+                      ensemble: float | None = None) -> OctoPolicy:
   """An OctoPolicy for ``model`` (an ``OctoModel``), optionally with other ``params``."""
   cfg = model.config
   head = head_kwargs(cfg)
@@ -323,7 +368,7 @@ def policy_from_model(model: Any, params: Any = None, *, actions_per_chunk: int 
                     image_shapes=image_shapes_of(model), actions_per_chunk=actions_per_chunk,
                     sampler=sampler, max_action=float(head.get("max_action", 5.0)),
                     num_samples=num_samples, name=name, info=info, render=render_look(cfg),
-                    proprio_dim=low_dims, proprio_norm=low_norm)
+                    proprio_dim=low_dims, proprio_norm=low_norm, ensemble=ensemble)
 
 
 # ------------------------------------------------------------------- loaders
@@ -382,7 +427,8 @@ def load_model_and_params(path: str | Path) -> tuple[Any, Any, int | None]:
 
 
 def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, sampler: str = "clip-x0",
-                     num_samples: int = 1, **_: Any) -> OctoPolicy:
+                     num_samples: int = 1, ensemble: float | None = None,
+                     **_: Any) -> OctoPolicy:
   """``--policy octo --checkpoint DIR``: a finetuned model of ours."""
   if checkpoint is None:
     raise ValueError("--policy octo needs --checkpoint DIR (a train.octo_ft run dir, one of its "
@@ -392,12 +438,13 @@ def load_octo_policy(checkpoint: str | None, actions_per_chunk: int = 1, sampler
   info = {"training": f"finetuned {step} steps" if step else "finetuned",
           "checkpoint": str(checkpoint), **{k: ft[k] for k in ("model", "pretrained") if k in ft}}
   return policy_from_model(model, params, actions_per_chunk=actions_per_chunk, sampler=sampler,
-                           num_samples=num_samples, name="octo", info=info)
+                           num_samples=num_samples, name="octo", info=info, ensemble=ensemble)
 
 
 def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 1,
                                model: str = "octo_small", sampler: str = "clip-x0",
-                               num_samples: int = 1, **_: Any) -> OctoPolicy:
+                               num_samples: int = 1, ensemble: float | None = None,
+                               **_: Any) -> OctoPolicy:
   """``--policy octo-zero-shot``: pretrained backbone (or a fresh preset), untrained 7-dim head.
 
   Actions are denormalised with the checkpoint's statistics when it has 7-dim ones, else
@@ -423,6 +470,7 @@ def load_octo_zero_shot_policy(checkpoint: str | None, actions_per_chunk: int = 
     mean, std = np.zeros(7, np.float32), np.ones(7, np.float32)
   return policy_from_model(m, actions_per_chunk=actions_per_chunk, stats=(mean, std),
                            sampler=sampler, num_samples=num_samples, name="octo-zero-shot",
+                           ensemble=ensemble,
                            info={"training": "0 (backbone loaded, head untrained)" if checkpoint
                                  else "0 (random init)"})
 
