@@ -27,16 +27,17 @@ stage_ft_bench() {  # stage_ft_bench SECONDS PRESETS: finetune steps/s at batch 
   stage ft_bench "$1" python3 bench/bench_finetune.py --presets "$2" --batch-sizes 16 \
     --steps 200 --steps-per-call 10 --out "$R/bench_ft.json"; }
 stage_octo_ablations() {  # stage_octo_ablations CKPT: Octo's eval ablations on seed 0, in order
-  # of worth: the 16-sample mean, temporal ensembling, then octo's own sampler (measured worse)
+  # of worth: the 16-sample mean, octo's own sampler, then temporal ensembling (it cut a CPU
+  # model's 48/64 to 26/64, docs/RESULTS.md)
   stage eval_k16 180 python3 -m train.eval --policy octo --checkpoint "$1" --seeds 0 \
     --num-envs 256 --gl-backend egl --no-progress --num-samples 16 --video-episodes 0 \
     --out "$R/eval_octo_k16" --name "Octo finetuned (mean of 16 samples)"
-  stage eval_ensemble 150 python3 -m train.eval --policy octo --checkpoint "$1" --seeds 0 \
-    --num-envs 256 --gl-backend egl --no-progress --ensemble --video-episodes 0 \
-    --out "$R/eval_octo_ensemble" --name "Octo finetuned (temporal ensemble)"
   stage eval_official 150 python3 -m train.eval --policy octo --checkpoint "$1" --seeds 0 \
     --num-envs 256 --gl-backend egl --no-progress --sampler official --video-episodes 0 \
-    --out "$R/eval_octo_official" --name "Octo finetuned (official sampler)"; }
+    --out "$R/eval_octo_official" --name "Octo finetuned (official sampler)"
+  stage eval_ensemble 150 python3 -m train.eval --policy octo --checkpoint "$1" --seeds 0 \
+    --num-envs 256 --gl-backend egl --no-progress --ensemble --video-episodes 0 \
+    --out "$R/eval_octo_ensemble" --name "Octo finetuned (temporal ensemble)"; }
 stage_octo_base() {  # stage_octo_base SECONDS BENCH_BUDGET_S
   stage octo "$1" python3 bench/bench_octo.py --presets octo_base --time-budget-s "$2" \
     --out "$R/bench_octo.json"; }
