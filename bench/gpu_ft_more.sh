@@ -2,8 +2,9 @@
 # is still warm, so /tmp/ft/ft holds that call's checkpoint): the evals one 570-s call cannot
 # hold, in order of worth under DEADLINE. Octo on seeds 0-3 in one command (1024 episodes:
 # issue 6's throughput count, one pooled row), Octo zero-shot on seed 0 (the run's exported
-# backbone with an untrained head, as in the README pipeline), then the official-sampler and
-# 16-sample ablations as far as DEADLINE reaches; then the seed's table with gpu_ft.sh's teacher.
+# backbone with an untrained head, as in the README pipeline), then the eval ablations (16-sample
+# mean, official sampler, temporal ensemble) as far as DEADLINE reaches; then the seed's table
+# with gpu_ft.sh's teacher.
 # For the recipe's 25K steps, give gpu_ft.sh FT_SECS=370 (octo-small on an H200: ~30 s of compile
 # in the first call, then ~79 steps/s; 315 s reached step 22050 on 2026-12-20):
 # that call then ends after the teacher's eval, and this one does Octo's.
