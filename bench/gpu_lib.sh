@@ -41,8 +41,10 @@ stage_octo_ablations() {  # stage_octo_ablations CKPT: Octo's eval ablations on 
 stage_octo_base() {  # stage_octo_base SECONDS BENCH_BUDGET_S
   stage octo "$1" python3 bench/bench_octo.py --presets octo_base --time-budget-s "$2" \
     --out "$R/bench_octo.json"; }
-stage() {  # stage NAME SECONDS CMD...
+stage() {  # stage NAME SECONDS CMD...; ONLY=name1,name2 runs just those stages (a short budget)
   local name=$1 secs=$2; shift 2
+  if [[ -n "${ONLY:-}" && ",$ONLY," != *",$name,"* ]]; then
+    echo "$name skipped (ONLY=$ONLY)" | tee -a "$R/stages.txt"; return; fi
   local l; l=$(left); (( secs > l )) && secs=$l
   if (( secs < 25 )); then echo "$name skipped (time)" | tee -a "$R/stages.txt"; return; fi
   echo "[gpu] === $name (limit ${secs}s) ==="

@@ -11,6 +11,7 @@
 # now, after the renderer's two read-backs side by side (EGL did not scale with workers), then
 # the batch-16 profile; the stages it measured follow as repeats.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
+# A short lease, two stages only:  ... && ONLY=demos_10k,ft_bench DEADLINE=320 bash bench/gpu_rest.sh
 set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
