@@ -43,7 +43,8 @@ stage_octo_base() {  # stage_octo_base SECONDS BENCH_BUDGET_S
     --out "$R/bench_octo.json"; }
 stage() {  # stage NAME SECONDS CMD...; ONLY=name1,name2 runs just those stages (a short budget)
   local name=$1 secs=$2; shift 2
-  if [[ -n "${ONLY:-}" && ",$ONLY," != *",$name,"* ]]; then
+  local only=${ONLY:-}; only=${only// /}  # "a, b" reads as "a,b"
+  if [[ -n "$only" && ",$only," != *",$name,"* ]]; then
     echo "$name skipped (ONLY=$ONLY)" | tee -a "$R/stages.txt"; return; fi
   local l; l=$(left); (( secs > l )) && secs=$l
   if (( secs < 25 )); then echo "$name skipped (time)" | tee -a "$R/stages.txt"; return; fi
