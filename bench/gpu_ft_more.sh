@@ -23,7 +23,11 @@ stage eval_octo_1024 420 python3 -m train.eval --policy octo --checkpoint $FT --
   --name "Octo finetuned"
 # zero-shot loads an exported model (the run's backbone); without one, a fresh octo_small
 ZERO=(); [ -f "$FT/export/config.json" ] && ZERO=(--checkpoint "$FT/export")
-stage eval_zero 150 python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" --seeds 0 \
+# Zero-shot episodes nearly all run to the 200-step cap: 143 s for one seed on an H200 and over
+# 150 s on an H100 (2026-12-21). ZERO_SEEDS=1,2,3 gives the seed's table its 3 seeds of new
+# episodes (~100 s a seed; ZERO_SECS to match).
+stage eval_zero ${ZERO_SECS:-200} python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" \
+  --seeds ${ZERO_SEEDS:-0} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
   --name "Octo zero-shot (untrained head)"
 stage_octo_ablations $FT

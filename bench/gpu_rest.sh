@@ -7,28 +7,30 @@
 # they are launch-bound or compute-bound. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
 # Its first run (2026-12-20 05:01, DEADLINE=450, docs/device_runs/2026-12-20_h200_gpu_rest) got
 # all but the 10K-episode dataset's end-to-end time, the finetune steps/s and the batch-16 train
-# step, so the first two run first
-# now, after the renderer's two read-backs side by side (EGL did not scale with workers), then
-# the batch-16 profile; the stages it measured follow as repeats.
+# step; its second (2026-12-21 18:34 on an H100, DEADLINE=555,
+# docs/device_runs/2026-12-21_h100_dart1/call3_gpu_rest) got the 10K-episode dataset, the
+# read-backs and SAC, but its finetune steps/s (130 s) and batch-16 step (100 s) ran out of
+# time building their models. So the finetune steps/s run first now, with room for the H100
+# host's slower model build, then both train steps (256 and 16) in one stage; the stages it
+# measured follow as repeats.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
-# A short lease, two stages only:  ... && ONLY=demos_10k,ft_bench DEADLINE=320 bash bench/gpu_rest.sh
+# A short lease, one stage only:  ... && ONLY=ft_bench DEADLINE=260 bash bench/gpu_rest.sh
 set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
+stage_ft_bench 240 octo_small,octo_tiny
+# profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
+# both train steps, batch 256 (issue 4's MFU) then 16, each with its profile
+stage octo_b256 220 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
+  --time-budget-s 190 --profile-dir /tmp/octo_profile --out $R/bench_octo_b256.json
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
-stage_ft_bench 130 octo_small,octo_tiny
-# profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
-stage octo_b16 100 python3 bench/bench_octo.py --presets octo_base --train-batches 16 \
-  --time-budget-s 70 --profile-dir /tmp/octo_profile --out $R/bench_octo_b16.json
 stage_sac  # cold: its cache ($XLA_CACHE, bench/gpu_lib.sh) starts empty each call
 stage_sac sac_warm 80  # the second launch: the programs the first one wrote
 stage demos 90 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 300 \
   --e2e-episodes 300 --gl-backend egl --out $R/bench_demos.json
-stage octo_b256 130 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
-  --time-budget-s 100 --profile-dir /tmp/octo_profile --out $R/bench_octo_b256.json
 rm -rf "$XLA_CACHE.noautotune"  # cold again, like the first launch, but without autotuning
 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" stage_sac sac_noautotune 90 \
   "$XLA_CACHE.noautotune"
@@ -36,5 +38,5 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in render demos_10k ft_bench octo_b16 demos octo_b256; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
+for f in ft_bench octo_b256 render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
   2>/dev/null | cut -c1-220; done

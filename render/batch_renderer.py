@@ -106,6 +106,19 @@ def _shutdown(procs: list, conns: list, blocks: list) -> None:
   blocks.clear()
 
 
+READBACK_CHOICES = ("auto",) + _worker.READBACKS
+
+
+def resolve_readback(readback: str, backend: str) -> str:
+  """The concrete read-back for ``readback`` on ``backend`` ("auto": pbo on EGL, else sync)."""
+  if readback not in READBACK_CHOICES:
+    raise ValueError(f"BatchRenderer: readback {readback!r} is not one of {READBACK_CHOICES} "
+                     "(--render-readback)")
+  if readback == "auto":
+    return "pbo" if backend == "egl" else "sync"
+  return readback
+
+
 class BatchRenderer:
   """Map batches of (qpos, target) to overhead and wrist uint8 images.
 
@@ -115,19 +128,20 @@ class BatchRenderer:
   ``offsamples`` overrides the model's multisample anti-aliasing (the Panda's default 4;
   0 is ~2.5x faster on llvmpipe, with jagged edges). ``readback="pbo"`` reads frames back
   through pixel buffer objects, one map per batch instead of a GPU wait per image (same pixels;
-  ``bench/bench_render.py --readback sync,pbo`` compares them). Docs: docs/DATASET.md.
+  ``bench/bench_render.py --readback sync,pbo`` compares them). ``"auto"`` picks pbo on EGL,
+  where it doubled a 16-worker pool's frames/s on an H100 host, and sync on OSMesa, where
+  readback is no bottleneck. Docs: docs/DATASET.md.
   """
 
   def __init__(self, num_workers: int | None = None, backend: str = "osmesa",
                model_xml: Any = None, overhead_size: int = 256, wrist_size: int = 128, *,
                shadows: bool = False, offsamples: int | None = None, max_chunk: int = 32,
                timeout_s: float = 300.0,
-               cameras: Sequence[str] = ("overhead", "wrist"), readback: str = "sync"):
+               cameras: Sequence[str] = ("overhead", "wrist"), readback: str = "auto"):
     if backend not in _worker.BACKENDS:
       raise ValueError(f"BatchRenderer: backend {backend!r} is not one of {_worker.BACKENDS} "
                        "(--gl-backend)")
-    if readback not in _worker.READBACKS:
-      raise ValueError(f"BatchRenderer: readback {readback!r} is not one of {_worker.READBACKS}")
+    readback = resolve_readback(readback, backend)
     num_workers = default_num_workers() if num_workers is None else int(num_workers)
     if num_workers < 1:
       raise ValueError(f"BatchRenderer: num_workers must be >= 1, got {num_workers} (--num-workers)")

@@ -129,12 +129,25 @@ def test_egl_workers_render_the_osmesa_pixels(pool, model):
     pytest.skip("no Mesa EGL vendor (scripts/setup.sh installs libegl-mesa0)")
   qpos, target = random_states(3, seed=3)
   ref_o, ref_w = pool.render(qpos, target)  # the module's OSMesa pool
-  for readback in ("sync", "pbo"):
+  for readback in ("sync", "pbo", "auto"):
     with BatchRenderer(num_workers=1, backend="egl", model_xml=model, readback=readback) as r:
+      assert r.worker_info[0]["readback"] == ("pbo" if readback == "auto" else readback)
       egl_o, egl_w = r.render(qpos, target)
     assert (green_pixels(egl_o) > 20).all()
     np.testing.assert_array_equal(egl_o, ref_o, err_msg=readback)
     np.testing.assert_array_equal(egl_w, ref_w, err_msg=readback)
+
+
+def test_auto_readback_is_pbo_on_egl_only():
+  """EGL's per-image GPU wait halved a 16-worker pool's frames/s (docs/BENCHMARKS.md), so the
+  default queues into pixel buffers there; OSMesa keeps the plain read."""
+  from render.batch_renderer import resolve_readback
+  assert resolve_readback("auto", "egl") == "pbo"
+  assert resolve_readback("auto", "osmesa") == "sync"
+  assert resolve_readback("sync", "egl") == "sync"
+  assert resolve_readback("pbo", "osmesa") == "pbo"
+  with pytest.raises(ValueError, match="--render-readback"):
+    resolve_readback("fast", "egl")
 
 
 @pytest.mark.parametrize("offsamples", [None, 0])

@@ -36,6 +36,7 @@ class CollectDemosConfig:
   num_steps: int | None = None  # control steps per episode; None = the env's MAX_STEPS
   chunk_size: int = 4096  # envs per jitted scan (memory bound on the accelerator)
   num_workers: int | None = None  # render workers; None = one per core (capped)
+  render_readback: Literal["auto", "sync", "pbo"] = "auto"  # frames out of GL; auto: pbo on egl, sync on osmesa
   gl_backend: Literal["osmesa", "egl"] = "osmesa"  # osmesa: CPU llvmpipe; egl: GPU hosts
   shadows: bool = False  # shadows + reflections: ~16-18x slower on llvmpipe (docs/DATASET.md)
   offsamples: int | None = None  # MSAA samples; None = the model's (4); 0: ~2.5x faster on CPU
@@ -104,7 +105,8 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
   renderer = BatchRenderer(num_workers=cfg.num_workers, backend=cfg.gl_backend,
                            model_xml=env.mj_model if hasattr(env, "mj_model") else None,
                            overhead_size=sizes["overhead"], wrist_size=sizes["wrist"],
-                           shadows=cfg.shadows, offsamples=cfg.offsamples)
+                           shadows=cfg.shadows, offsamples=cfg.offsamples,
+                           readback=cfg.render_readback)
   timings["renderer_start_s"] = time.perf_counter() - t0
   try:
     num_steps = cfg.num_steps or MAX_STEPS
@@ -164,7 +166,8 @@ def collect(cfg: CollectDemosConfig) -> dict[str, Any]:
               "versions": {"python": platform.python_version(), "jax": jax.__version__,
                            "mujoco": mujoco.__version__},
               "renderer": {"backend": cfg.gl_backend, "workers": renderer.num_workers,
-                           "shadows": cfg.shadows, "offsamples": cfg.offsamples},
+                           "shadows": cfg.shadows, "offsamples": cfg.offsamples,
+                           "readback": renderer.readback},
               "host": platform.node(), "devices": [str(d) for d in jax.devices()]},
           "collection": summary,
       }

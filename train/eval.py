@@ -20,7 +20,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 from mjx_octo.config import cli, to_dict, write_json
 
@@ -47,6 +47,7 @@ class EvalConfig:
   video_fps: int = 20
   gl_backend: str = "osmesa"  # osmesa (CPU) or egl (GPU hosts)
   num_render_workers: int | None = None  # None: one per core
+  render_readback: Literal["auto", "sync", "pbo"] = "auto"  # frames out of GL; auto: pbo on egl, sync on osmesa
   shadows: bool | None = None  # None: as the training frames were; True/False: a deliberate look shift
   training_curve: bool = False  # evaluate every checkpoint of the run dir --checkpoint
   policy_module: tuple[str, ...] = ()  # extra modules to import; they may register loaders
@@ -180,7 +181,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
         trained_look = dict(getattr(policy, "render_kwargs", None) or {})
         look = {**trained_look, **({} if cfg.shadows is None else {"shadows": cfg.shadows})}
         renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
-                                 **look)
+                                 readback=cfg.render_readback, **look)
         if look != trained_look and needs_images:
           print(f"[eval] --shadows {cfg.shadows}: rendering {renderer.look}, not the training "
                 f"frames' look {trained_look or '(renderer defaults)'}: a deliberate visual shift",

@@ -348,7 +348,8 @@ class Evaluator:
       from mjx_octo.finetune.policy import render_look
       look = render_look(self.model.config) or {}
       self._renderer = BatchRenderer(num_workers=self.cfg.render_workers, backend=backend,
-                                     overhead_size=int(p), wrist_size=int(w), **look)
+                                     overhead_size=int(p), wrist_size=int(w),
+                                     readback=self.cfg.render_readback, **look)
     return self._renderer
 
   def __call__(self, params: Any, step: int, final: bool) -> dict[str, Any]:

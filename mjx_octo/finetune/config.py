@@ -105,6 +105,7 @@ class FinetuneConfig:
   eval_num_samples: int = 1  # eval: average this many denoised chunks per step
   video_episodes: int = 4  # episodes in the MP4 (0 = none)
   render_workers: int | None = None  # None = automatic
+  render_readback: Literal["auto", "sync", "pbo"] = "auto"  # frames out of GL; auto: pbo on egl, sync on osmesa
   gl_backend: str | None = None  # osmesa | egl; None = $MUJOCO_GL, else egl on GPU, osmesa on CPU
   eval_max_steps: int | None = None  # episode cap; None = the env's MAX_STEPS (200)
   # --- drills
