@@ -11,6 +11,7 @@ in the reach zone. The last lines printed are a markdown table.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import platform
@@ -61,7 +62,7 @@ def bench_one(workers: int, frames: int, backend: str, shadows: bool, repeats: i
     best = float("inf")
     for _ in range(repeats):
       t0 = time.perf_counter()
-      r.render(qpos, target)
+      frames_out = r.render(qpos, target)
       best = min(best, time.perf_counter() - t0)
     t0 = time.perf_counter()
     for i in range(20):  # closed-loop use: a small batch per call
@@ -71,7 +72,25 @@ def bench_one(workers: int, frames: int, backend: str, shadows: bool, repeats: i
   return {"workers": workers, "backend": backend, "shadows": shadows, "offsamples": offsamples,
           "readback": readback, "frames": frames,
           "seconds": best, "fps_total": fps, "fps_per_worker": fps / workers,
-          "start_s": start_s, "small_batch_ms": small_ms, "capacity": r.capacity}
+          "start_s": start_s, "small_batch_ms": small_ms, "capacity": r.capacity,
+          "pixels_sha256": pixels_digest(frames_out)}
+
+
+def pixels_digest(frames) -> str:
+  """One digest of every camera's frames: rows with equal states and look must agree."""
+  h = hashlib.sha256()
+  for a in frames:
+    h.update(a.tobytes())
+  return h.hexdigest()[:16]
+
+
+def readback_agreement(rows: list[dict]) -> dict[str, bool]:
+  """Per (workers, shadows, MSAA): whether every read-back gave the same pixels."""
+  groups: dict[str, set] = {}
+  for r in rows:
+    key = f"workers={r['workers']} shadows={r['shadows']} offsamples={r['offsamples']}"
+    groups.setdefault(key, set()).add(r["pixels_sha256"])
+  return {k: len(v) == 1 for k, v in groups.items()}
 
 
 def main() -> list[dict]:
@@ -95,8 +114,10 @@ def main() -> list[dict]:
           rows.append(row)
           print(json.dumps(row), flush=True)
   host = {"host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()}
+  agree = readback_agreement(rows) if len(readbacks) > 1 else {}
   if cfg.out:
-    write_json(cfg.out, {"config": dataclasses.asdict(cfg), "host": host, "rows": rows})
+    write_json(cfg.out, {"config": dataclasses.asdict(cfg), "host": host, "rows": rows,
+                         "readbacks_same_pixels": agree})
   print(f"\nrenderer on {host['host']} ({host['cpus']} CPUs), one frame = overhead 256^2 + wrist 128^2")
   print("| backend | readback | shadows | MSAA | workers | frames/s total | frames/s per worker | "
         "start (s) | batch of `workers` (ms) |")
@@ -107,6 +128,10 @@ def main() -> list[dict]:
           f"{r['workers']} | "
           f"{r['fps_total']:.1f} | {r['fps_per_worker']:.1f} | {r['start_s']:.2f} | "
           f"{r['small_batch_ms']:.1f} |")
+  if agree:
+    same = all(agree.values())
+    print(f"\nread-backs {', '.join(readbacks)} gave the same pixels: "
+          f"{'yes' if same else 'NO: ' + ', '.join(k for k, v in agree.items() if not v)}")
   return rows
 
 

@@ -25,7 +25,7 @@ stage eval_octo_1024 420 python3 -m train.eval --policy octo --checkpoint $FT --
 ZERO=(); [ -f "$FT/export/config.json" ] && ZERO=(--checkpoint "$FT/export")
 # Zero-shot episodes nearly all run to the 200-step cap: 143 s for one seed on an H200 and over
 # 150 s on an H100 (2026-12-21). ZERO_SEEDS=1,2,3 gives the seed's table its 3 seeds of new
-# episodes (~100 s a seed; ZERO_SECS to match).
+# episodes; give it ZERO_SECS=420 (an estimate, not yet timed).
 stage eval_zero ${ZERO_SECS:-200} python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" \
   --seeds ${ZERO_SEEDS:-0} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \

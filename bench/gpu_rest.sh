@@ -9,9 +9,9 @@
 # all but the 10K-episode dataset's end-to-end time, the finetune steps/s and the batch-16 train
 # step; its second (2026-12-21 18:34 on an H100, DEADLINE=555,
 # docs/device_runs/2026-12-21_h100_dart1/call3_gpu_rest) got the 10K-episode dataset, the
-# read-backs and SAC, but its finetune steps/s (130 s) and batch-16 step (100 s) ran out of
-# time building their models. So the finetune steps/s run first now, with room for the H100
-# host's slower model build, then both train steps (256 and 16) in one stage; the stages it
+# read-backs and SAC, but its finetune steps/s (130 s, nothing printed after octo-small started)
+# and batch-16 step (100 s, out after its profile) ran out of time. So the finetune steps/s run
+# first now, with more time, then both train steps (256 and 16) in one stage; the stages it
 # measured follow as repeats.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 # A short lease, one stage only:  ... && ONLY=ft_bench DEADLINE=260 bash bench/gpu_rest.sh

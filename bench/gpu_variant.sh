@@ -10,20 +10,24 @@
 #   source bench/device_env.sh && DEMO_NOISE=1.0 DEADLINE=585 bash bench/gpu_variant.sh
 # Budget (H200, 2026-12-20 figures): demos ~25 s, finetune start-up and export ~95 s, 25K steps
 # ~350 s (30 s compile, then ~79 steps/s), the final eval of 512 envs ~70 s. On an H100
-# (2026-12-21): ~35 s to the first steps, 74 steps/s, the eval 84 s, and FT_SECS=360 left the
-# stage too little time to write its GIF and results.json (the checkpoint, export and eval JSON
-# were on disk): give it FT_SECS=320 there.
+# (2026-12-21): ~35 s to the first steps, 74 steps/s, the eval 84 s; the stage then ran out while
+# writing the episode GIF, before results.json (the checkpoint, export and eval JSON were on
+# disk). So the GIF is off by default now (VIDEO_EPISODES; gpu_ft_more.sh writes one).
+#   RENDER_READBACK  auto | sync | pbo (--render-readback). The 2026-12-21 DART run predates
+#                    auto (pbo on EGL) and read back with sync: its twin should pass sync.
 set -u
 R=/tmp/var_${VARIANT:-v} PACK=variant_${VARIANT:-v}
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --num-episodes ${DEMO_EPISODES:-300} --action-noise ${DEMO_NOISE:-0} --out $R/demos \
+  --render-readback ${RENDER_READBACK:-auto} \
   --gl-backend egl --no-progress --contact-sheet $R/contact_sheet.png
-stage ft $(( ${FT_SECS:-360} + 230 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
+stage ft $(( ${FT_SECS:-360} + 200 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model ${FT_MODEL:-octo_small} --proprio ${PROPRIO:-none} --time-limit-s ${FT_SECS:-360} \
   --steps-per-call 50 --checkpoint-every 5000 --log-every 500 --num-envs ${EVAL_ENVS:-512} \
-  --eval-seed ${EVAL_SEED:-1} --eval-every ${EVAL_EVERY:-0} --video-episodes 4 --out $R/ft
+  --eval-seed ${EVAL_SEED:-1} --eval-every ${EVAL_EVERY:-0} --video-episodes ${VIDEO_EPISODES:-0} \
+  --render-readback ${RENDER_READBACK:-auto} --out $R/ft
 cp $R/ft/eval/*.json $R/ 2>/dev/null
 pack
 echo; echo "[gpu] stages:"; cat $R/stages.txt

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -157,7 +160,7 @@ def test_pbo_readback_gives_the_sync_pixels(pool, model, offsamples):
   buffers are reused, and in a batch split across chunks."""
   qpos, target = random_states(9, seed=4)
   kw = {"model_xml": model, "offsamples": offsamples, "max_chunk": 4}
-  with BatchRenderer(num_workers=1, **kw) as sync:
+  with BatchRenderer(num_workers=1, readback="sync", **kw) as sync:
     assert sync.worker_info[0]["readback"] == "sync"
     ref = sync.render(qpos, target)
   with BatchRenderer(num_workers=2, readback="pbo", **kw) as pbo:
@@ -213,3 +216,25 @@ def test_renderer_loads_without_brax_or_mjx():
   assert proc.returncode == 0, log
   assert "RENDERED (1, 256, 256, 3) (1, 128, 128, 3)" in log, log
   assert "ENV-NEEDS: blocked" in log, log
+
+
+def test_bench_render_flags_readbacks_that_disagree():
+  """bench_render compares the read-backs' pixels on the device, where no test runs NVIDIA's EGL."""
+  import importlib.util
+  path = Path(__file__).resolve().parents[1] / "bench" / "bench_render.py"
+  spec = importlib.util.spec_from_file_location("bench_render_under_test", path)
+  mod = importlib.util.module_from_spec(spec)
+  sys.modules[spec.name] = mod  # its dataclass config resolves annotations through it
+  try:
+    spec.loader.exec_module(mod)
+  finally:
+    sys.modules.pop(spec.name, None)
+  row = {"shadows": False, "offsamples": None}
+  rows = [{**row, "workers": 1, "pixels_sha256": "aa"}, {**row, "workers": 1, "pixels_sha256": "aa"},
+          {**row, "workers": 4, "pixels_sha256": "bb"}, {**row, "workers": 4, "pixels_sha256": "cc"}]
+  assert mod.readback_agreement(rows) == {"workers=1 shadows=False offsamples=None": True,
+                                          "workers=4 shadows=False offsamples=None": False}
+  frames = [np.zeros((3, 2, 2, 3), np.uint8), np.ones((3, 1, 1, 3), np.uint8)]
+  other = [frames[0], frames[1] * 2]
+  assert mod.pixels_digest(frames) != mod.pixels_digest(other)
+  assert mod.pixels_digest(frames) == mod.pixels_digest([f.copy() for f in frames])
