@@ -1,7 +1,7 @@
 # The second device call of the headline, on the machine bench/gpu_ft.sh just ran on (while it
 # is still warm, so /tmp/ft/ft holds that call's checkpoint): the evals one 570-s call cannot
 # hold, in order of worth under DEADLINE. Octo on seeds 0-3 in one command (1024 episodes:
-# issue 6's throughput count, one pooled row), Octo zero-shot on seed 0 (the run's exported
+# issue 6's throughput count, one pooled row), Octo zero-shot on seeds 1-3 (the run's exported
 # backbone with an untrained head, as in the README pipeline), then the eval ablations (16-sample
 # mean, official sampler, temporal ensemble) as far as DEADLINE reaches; then the seed's table
 # with gpu_ft.sh's teacher.
@@ -24,10 +24,11 @@ stage eval_octo_1024 420 python3 -m train.eval --policy octo --checkpoint $FT --
 # zero-shot loads an exported model (the run's backbone); without one, a fresh octo_small
 ZERO=(); [ -f "$FT/export/config.json" ] && ZERO=(--checkpoint "$FT/export")
 # Zero-shot episodes nearly all run to the 200-step cap: 143 s for one seed on an H200 and over
-# 150 s on an H100 (2026-12-21). ZERO_SEEDS=1,2,3 gives the seed's table its 3 seeds of new
-# episodes; give it ZERO_SECS=420 (an estimate, not yet timed).
-stage eval_zero ${ZERO_SECS:-200} python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" \
-  --seeds ${ZERO_SEEDS:-0} \
+# 150 s on an H100 (2026-12-21). The seed's table wants 3 seeds of new episodes, so ZERO_SEEDS
+# is 1,2,3 by default, under ZERO_SECS=420 (an estimate, not yet timed); ZERO_SEEDS=0 ZERO_SECS=200
+# is the one-seed row of 2026-12-20.
+stage eval_zero ${ZERO_SECS:-420} python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" \
+  --seeds ${ZERO_SEEDS:-1,2,3} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
   --name "Octo zero-shot (untrained head)"
 stage_octo_ablations $FT
