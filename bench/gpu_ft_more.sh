@@ -1,7 +1,7 @@
 # The second device call of the headline, on the machine bench/gpu_ft.sh just ran on (while it
 # is still warm, so /tmp/ft/ft holds that call's checkpoint): the evals one 570-s call cannot
 # hold, in order of worth under DEADLINE. Octo on seeds 0-3 in one command (1024 episodes:
-# issue 6's throughput count, one pooled row), Octo zero-shot on seeds 1-3 (the run's exported
+# issue 6's throughput count, one pooled row), Octo zero-shot on seeds 0-2 (the run's exported
 # backbone with an untrained head, as in the README pipeline), then the eval ablations (16-sample
 # mean, official sampler, temporal ensemble) as far as DEADLINE reaches; then the seed's table
 # with gpu_ft.sh's teacher.
@@ -24,11 +24,13 @@ stage eval_octo_1024 420 python3 -m train.eval --policy octo --checkpoint $FT --
 # zero-shot loads an exported model (the run's backbone); without one, a fresh octo_small
 ZERO=(); [ -f "$FT/export/config.json" ] && ZERO=(--checkpoint "$FT/export")
 # Zero-shot episodes nearly all run to the 200-step cap: 143 s for one seed on an H200 and over
-# 150 s on an H100 (2026-12-21). The seed's table wants 3 seeds of new episodes, so ZERO_SEEDS
-# is 1,2,3 by default, under ZERO_SECS=420 (an estimate, not yet timed); ZERO_SEEDS=0 ZERO_SECS=200
-# is the one-seed row of 2026-12-20.
-stage eval_zero ${ZERO_SECS:-420} python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" \
-  --seeds ${ZERO_SEEDS:-1,2,3} \
+# 150 s on an H100 (2026-12-21). The seed's table wants 3 seeds, so ZERO_SEEDS is 0,1,2 by
+# default, the teacher's seeds in gpu_ft.sh (all new episodes since demos have their own reset
+# stream), under ZERO_SECS=400: an estimate from the H200's one-seed split (~80 s of start-up,
+# ~64 s a seed loop), not yet timed. After the ~163-s 1024-episode stage that leaves a 570-s call
+# little or no time for the ablations. ZERO_SEEDS=0 ZERO_SECS=150 is the 2026-12-20 one-seed row.
+stage eval_zero ${ZERO_SECS:-400} python3 -m train.eval --policy octo-zero-shot "${ZERO[@]}" \
+  --seeds ${ZERO_SEEDS:-0,1,2} \
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
   --name "Octo zero-shot (untrained head)"
 stage_octo_ablations $FT
