@@ -2,28 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def load_bench(name: str = "bench_octo"):
-  """A bench/ script as a module (bench/ is no package)."""
-  spec = importlib.util.spec_from_file_location(name, REPO / "bench" / f"{name}.py")
-  mod = importlib.util.module_from_spec(spec)
-  sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
-  spec.loader.exec_module(mod)
-  return mod
+from bench_scripts import load_bench
 
 
 @pytest.mark.slow
 def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-  bench = load_bench()
+  bench = load_bench("bench_octo")
   out = tmp_path / "octo_quick.json"
   result = bench.main(["--quick", "--out", str(out), "--profile-dir", str(tmp_path / "prof"),
                        "--profile-steps", "2"])

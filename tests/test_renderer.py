@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
@@ -220,15 +217,8 @@ def test_renderer_loads_without_brax_or_mjx():
 
 def test_bench_render_flags_readbacks_that_disagree():
   """bench_render compares the read-backs' pixels on the device, where no test runs NVIDIA's EGL."""
-  import importlib.util
-  path = Path(__file__).resolve().parents[1] / "bench" / "bench_render.py"
-  spec = importlib.util.spec_from_file_location("bench_render_under_test", path)
-  mod = importlib.util.module_from_spec(spec)
-  sys.modules[spec.name] = mod  # its dataclass config resolves annotations through it
-  try:
-    spec.loader.exec_module(mod)
-  finally:
-    sys.modules.pop(spec.name, None)
+  from bench_scripts import load_bench
+  mod = load_bench("bench_render")
   row = {"shadows": False, "offsamples": None}
   rows = [{**row, "workers": 1, "pixels_sha256": "aa"}, {**row, "workers": 1, "pixels_sha256": "aa"},
           {**row, "workers": 4, "pixels_sha256": "bb"}, {**row, "workers": 4, "pixels_sha256": "cc"}]

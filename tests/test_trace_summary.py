@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from test_bench_octo_smoke import load_bench
+from bench_scripts import load_bench
 
 
 def _meta(kind, pid, name, tid=None):
