@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import platform
 import sys
 import time
@@ -169,6 +170,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                image_size=256, num_frames=200)
   import jax
 
+  # The model build's phases (init lowered / compiled / ran) on stdout: the build is ~100 s of a
+  # GPU run (2026-12-21) and this says which phase it is.
+  octo_log = logging.getLogger("mjx_octo.octo.octo_model")
+  octo_log.setLevel(logging.INFO)
+  octo_log.addHandler(logging.StreamHandler(sys.stdout))
+  octo_log.propagate = False  # once, not again through a root handler another library set
   arrays = synthetic_arrays(args.num_frames, args.image_size)
   rows = []
   for preset in [p for p in args.presets.split(",") if p]:

@@ -19,7 +19,7 @@ set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
-stage_ft_bench 240 octo_small,octo_tiny
+stage_ft_bench 240 octo_tiny,octo_small  # octo-tiny first: octo-small was measured (2026-12-21, H200)
 # profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
 # both train steps, batch 256 (issue 4's MFU) then 16, each with its profile
 stage octo_b256 220 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \

@@ -469,8 +469,9 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   std = np.asarray(arrays.action_stats["std"], np.float32)
 
   dtype = compute_dtype(cfg.bf16)
+  t_build = time.perf_counter()
   model, how = build_model(cfg, arrays, dtype, stats)
-  log.info("%s", how)
+  log.info("%s (model built in %.1f s)", how, time.perf_counter() - t_build)
   model.config["finetune"]["render"] = meta["render"]  # eval renders as the data was
   model = choose_attention(cfg, model, dtype, per_device)
   frozen_keys = tuple(cfg.optim.frozen_keys)

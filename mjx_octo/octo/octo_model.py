@@ -11,6 +11,7 @@ from __future__ import annotations
 import enum
 import logging
 import os
+import time
 from functools import partial
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
@@ -191,16 +192,23 @@ class OctoModel:
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], dict(example_batch))
     obs, task = batch["observation"], batch["task"]
     rng = jax.random.PRNGKey(0) if rng is None else rng
+    # The init's three phases are timed: on a GPU the build took ~100 s (2026-12-21), and the
+    # log is how a device run says which phase it was.
+    t0 = time.perf_counter()
     lowered = jax.jit(lambda r: module.init(r, obs, task, obs["timestep_pad_mask"],
                                             train=False)).lower(rng)
-    params = _compile_once(lowered)(rng)["params"]
+    t1 = time.perf_counter()
+    compiled = _compile_once(lowered)
+    t2 = time.perf_counter()
+    params = jax.block_until_ready(compiled(rng)["params"])
+    init_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
     if isinstance(text_processor, str) and text_processor == "config":
       text_processor = make_text_processor(config, t5_configs=t5)
     model = cls(module=module, text_processor=text_processor, config=config, params=params,
                 example_batch=batch, dataset_statistics=dataset_statistics, t5_configs=t5)
     (log.warning if verbose else log.info)(
-        "OctoModel: %d params (%d without hf_model)", param_count(params, None),
-        param_count(params))
+        "OctoModel: %d params (%d without hf_model); init lowered in %.1f s, compiled in %.1f s, "
+        "ran in %.1f s", param_count(params, None), param_count(params), *init_s)
     return model
 
   @classmethod
