@@ -26,7 +26,7 @@ stage val_demos 40 python3 -m train.collect_demos --preset demos_default --teach
 VAL=(); [ -f $R/val/meta.json ] && VAL=(--val-dataset $R/val)
 stage ft $(( ${FT_SECS:-120} + 130 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-120} --steps-per-call 50 \
-  --num-envs 0 --checkpoint-every 2000 --log-every 500 --out $R/ft "${VAL[@]}"
+  --num-envs 0 --checkpoint-every 2000 --log-every 500 --no-progress --out $R/ft "${VAL[@]}"
 stage eval_teacher 60 python3 -m train.eval --policy teacher --checkpoint $TEACHER --seeds $SEEDS \
   --num-envs 256 --no-progress --video-episodes 0 --out $R/eval_teacher --name "SAC teacher"
 stage eval_octo 240 python3 -m train.eval --policy octo --checkpoint $R/ft --seeds 0 \

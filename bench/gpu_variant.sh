@@ -27,7 +27,7 @@ stage ft $(( ${FT_SECS:-360} + 200 )) python3 -m train.octo_ft --preset ft_defau
   --model ${FT_MODEL:-octo_small} --proprio ${PROPRIO:-none} --time-limit-s ${FT_SECS:-360} \
   --steps-per-call 50 --checkpoint-every 5000 --log-every 500 --num-envs ${EVAL_ENVS:-512} \
   --eval-seed ${EVAL_SEED:-1} --eval-every ${EVAL_EVERY:-0} --video-episodes ${VIDEO_EPISODES:-0} \
-  --render-readback ${RENDER_READBACK:-auto} --out $R/ft
+  --render-readback ${RENDER_READBACK:-auto} --no-progress --out $R/ft
 cp $R/ft/eval/*.json $R/ 2>/dev/null
 pack
 echo; echo "[gpu] stages:"; cat $R/stages.txt

@@ -5,6 +5,7 @@ and mismatched datasets / checkpoints fail with a clear message before any train
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -90,14 +91,26 @@ def test_time_limit_ends_training_like_num_steps(work, straight):
   assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b)  # fused steps: float rounding only
 
 
-def test_host_prefetch_and_fused_steps_match(work, straight):
-  """The fallback for datasets that do not fit on the device, with 2 steps per jitted call."""
+def test_host_prefetch_and_fused_steps_match(work, straight, caplog, capsys):
+  """The fallback for datasets that do not fit on the device, with 2 steps per jitted call.
+  Run with --no-progress: one plain log line per metrics row, and no progress bar."""
   from train import octo_ft
-  res = octo_ft.main(args(work, "host", **{"num-steps": 6, "data-on-device": "no",
-                                           "steps-per-call": 2, "prefetch": 2}))
+  lg = logging.getLogger("octo_ft")  # it does not propagate to the root, where caplog listens
+  lg.addHandler(caplog.handler)
+  try:
+    res = octo_ft.main(args(work, "host", **{"num-steps": 6, "data-on-device": "no",
+                                             "steps-per-call": 2, "prefetch": 2,
+                                             "no-progress": True}))
+  finally:
+    lg.removeHandler(caplog.handler)
   assert res["data"] == "host-prefetch" and res["status"] == "done"
-  rows = lambda d: [json.loads(l)["loss"] for l in (d / "metrics.jsonl").open()]
-  np.testing.assert_allclose(rows(work / "host"), rows(straight), rtol=1e-5)
+  rows = lambda d: [json.loads(l) for l in (d / "metrics.jsonl").open()]
+  np.testing.assert_allclose([r["loss"] for r in rows(work / "host")],
+                             [r["loss"] for r in rows(straight)], rtol=1e-5)
+  lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("step ")]
+  assert [line.split()[1] for line in lines] == [f"{r['step']}/6" for r in rows(work / "host")]
+  assert all(f"loss {r['loss']:.4f}" in line for line, r in zip(lines, rows(work / "host")))
+  assert "finetune:" not in capsys.readouterr().err  # tqdm's bar is off
   a = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params_at(work / "host", 6))])
   b = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params_at(straight, 6))])
   assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b)

@@ -682,7 +682,8 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
       last.update(loss=float(loss[-1]), grad_norm=float(gn[-1]),
                   lr=float(np.atleast_1d(host["lr"])[-1]))
 
-  bar = tqdm(total=stop_at, initial=start, desc="finetune", unit="step", disable=not is_main,
+  bar = tqdm(total=stop_at, initial=start, desc="finetune", unit="step",
+             disable=not (is_main and cfg.progress),
              dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
   sigs = ckpt_lib.StopSignals()
   try:
@@ -730,6 +731,9 @@ def train_loop(cfg: FinetuneConfig, state: TrainState, frozen: Any, single, mult
             metrics_f.flush()
           bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}", **(
               {"val_loss": f"{row['val_loss']:.4f}"} if "val_loss" in row else {}))
+          if is_main and not cfg.progress:  # a log file gets lines, not carriage returns
+            log.info("step %d/%d loss %.4f%s %.1f steps/s", step, stop_at, row["loss"],
+                     f" val_loss {row['val_loss']:.4f}" if "val_loss" in row else "", sps)
           acc.update(loss=0.0, grad_norm=0.0, n=0)
           t_log, steps_log, paused = now, 0, 0.0
         if step % cfg.checkpoint_every == 0 or stopping:

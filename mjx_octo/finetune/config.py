@@ -96,6 +96,7 @@ class FinetuneConfig:
   log_every: int = 100  # steps between metrics.jsonl / TensorBoard rows
   checkpoint_every: int = 1000  # steps between orbax checkpoints
   keep: int = 3  # checkpoints kept
+  progress: bool = True  # tqdm bar; --no-progress prints one plain line per log row instead
   # --- closed-loop eval
   eval_every: int = 5000  # 0 = only at the end
   num_envs: int = 16  # 0 = no closed-loop eval
