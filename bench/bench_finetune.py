@@ -174,7 +174,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
   # GPU run (2026-12-21) and this says which phase it is.
   octo_log = logging.getLogger("mjx_octo.octo.octo_model")
   octo_log.setLevel(logging.INFO)
-  octo_log.addHandler(logging.StreamHandler(sys.stdout))
+  if not any(getattr(h, "_bench_finetune", False) for h in octo_log.handlers):
+    handler = logging.StreamHandler(sys.stdout)
+    handler._bench_finetune = True  # a second main() in one process adds no second copy
+    octo_log.addHandler(handler)
   octo_log.propagate = False  # once, not again through a root handler another library set
   arrays = synthetic_arrays(args.num_frames, args.image_size)
   rows = []
