@@ -19,7 +19,9 @@ set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
-stage_ft_bench 240 octo_tiny,octo_small  # octo-tiny first: octo-small was measured (2026-12-21, H200)
+# octo-base's 25K-step time (issue 5 names an H100; its only row is an H200's, 2026-12-20); octo-small
+# (2026-12-21) and octo-tiny (2026-12-22) were measured on an H200
+stage_ft_bench 240 octo_base
 # profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
 # both train steps, batch 256 (issue 4's MFU) then 16, each with its profile
 stage octo_b256 220 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
