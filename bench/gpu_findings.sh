@@ -1,12 +1,16 @@
 # One finding (docs/FINDINGS.md) at its preset's GPU scale, spread over as many device calls as
 # it needs: each call runs `python -m train.findings` under DEADLINE and stops it with SIGTERM
-# (octo_ft saves a checkpoint and exits cleanly); the next call on the still-warm machine runs
-# the same command, which reuses every finished stage and resumes the interrupted finetune.
+# (mid-training octo_ft saves a checkpoint and exits cleanly; a demos, build or eval stage cut
+# short runs again); the next call on the still-warm machine runs the same command, which
+# reuses every finished stage and resumes the interrupted finetune.
 # A two-variant finding at 25K steps each is ~20 min of H200 time, 3 calls; at --ft-steps 12000 it
 # took 2 calls (987 s of findings time, 2026-12-22, docs/device_runs/2026-12-22_h200_findings_cameras).
 # The device run adds only operational settings to the preset (fused steps, plain log lines,
-# sparser checkpoints); they do not change the results (tests/test_finetune_resume.py).
-# Usage on the device:  source bench/device_env.sh && FINDING=finding_cameras DEADLINE=570 \
+# sparser checkpoints); they do not change training (tests/test_finetune_resume.py), though
+# --log-every sets the span each logged loss is the mean of (the table's final train loss).
+# DEADLINE counts from this script's start, after device_env.sh and the machine's own start:
+# DEADLINE=570 ran 586 s of a 600-s call (2026-12-22), so 540 leaves room for the save and pack.
+# Usage on the device:  source bench/device_env.sh && FINDING=finding_cameras DEADLINE=540 \
 #   bash bench/gpu_findings.sh      (the same command again for the next call)
 # A shorter lease: FINDINGS_ARGS="--ft-steps 12000" (any train.findings flag; the run dir's name
 # carries them, and train.findings refuses to reuse stages made with other arguments).
@@ -31,7 +35,9 @@ preset["ft"] = ft
 preset["_doc"] = f"{name} with device-only operational settings (bench/gpu_findings.sh)"
 json.dump(preset, open(dest, "w"), indent=1)
 EOF
-left=$(( ${DEADLINE:-570} - ($(date +%s) - T0) - 25 ))  # 25 s to save, pack and print
+[ -s "$F/device_preset.json" ] || { echo "[gpu_findings] could not write $F/device_preset.json"; exit 1; }
+left=$(( ${DEADLINE:-540} - ($(date +%s) - T0) - 25 ))  # 25 s to save, pack and print
+(( left >= 30 )) || { echo "[gpu_findings] DEADLINE=${DEADLINE:-540} leaves ${left}s: too little"; exit 1; }
 echo "[gpu_findings] $FINDING: up to ${left}s this call"
 s=$(date +%s)
 timeout -s TERM -k 20 "$left" python3 -m train.findings --preset "$F/device_preset.json" \
@@ -45,4 +51,5 @@ echo "call rc=$rc took=$(( $(date +%s) - s ))s at $(date -u +%FT%TZ)" | tee -a "
   -not -path '*/export/*' -not -name episodes.json | tar czf "$OUT/findings_$FINDING${TAG:+_$TAG}.tgz" -T -)
 echo; echo "[gpu_findings] calls:"; cat "$F/calls.txt"
 grep -h "^\[findings\]\|seed [0-9]:\|step [0-9]*/" "$F/findings.log" | tail -n 40 | cut -c1-220
-[ -f "$F/out/FINDINGS.md" ] && cat "$F/out/FINDINGS.md"
+if [ -f "$F/out/FINDINGS.md" ]; then cat "$F/out/FINDINGS.md"; else
+  echo "[gpu_findings] not finished (rc=$rc): run the same command again on this warm machine"; fi

@@ -2,8 +2,8 @@
 # the default 300-episode dataset end to end with bench_demos' memory fix, and the ~60K-image
 # 10K-episode one (issue 3); the octo-base train step at batch 256 and its MFU (issue 4); the
 # SAC teacher's launch-to-success split into XLA compile per phase, cold and with a warm
-# persistent cache, and with GPU autotuning off (issue 2); octo-small/tiny finetune steps/s
-# (issue 5); and, from a profile of bench_octo's train steps (batch 256 and 16), whether
+# persistent cache, and with GPU autotuning off (issue 2); finetune steps/s, now octo-base's
+# alone (issue 5: octo-small and octo-tiny were measured on an H200, 2026-12-21 and -22); and, from a profile of bench_octo's train steps (batch 256 and 16), whether
 # they are launch-bound or compute-bound. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
 # Its first run (2026-12-20 05:01, DEADLINE=450, docs/device_runs/2026-12-20_h200_gpu_rest) got
 # all but the 10K-episode dataset's end-to-end time, the finetune steps/s and the batch-16 train
@@ -11,7 +11,7 @@
 # docs/device_runs/2026-12-21_h100_dart1/call3_gpu_rest) got the 10K-episode dataset, the
 # read-backs and SAC, but its finetune steps/s (130 s, nothing printed after octo-small started)
 # and batch-16 step (100 s, out after its profile) ran out of time. So the finetune steps/s run
-# first now, with more time, then both train steps (256 and 16) in one stage; the stages it
+# first, with more time, then both train steps (256 and 16) in one stage; the stages it
 # measured follow as repeats.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 # A short lease, one stage only:  ... && ONLY=ft_bench DEADLINE=260 bash bench/gpu_rest.sh

@@ -8,9 +8,10 @@ per phase of a run and can keep compiled programs on disk for the next launch.
 from __future__ import annotations
 
 import collections
+import contextlib
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import jax
 import jax.monitoring
@@ -22,6 +23,25 @@ TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 LOWER_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: "lower"}
+
+
+THREEFRY_KERNEL_FLAG = "jax_threefry_gpu_kernel_lowering"
+
+
+@contextlib.contextmanager
+def threefry_gpu_kernel(enabled: bool = True) -> Iterator[None]:
+  """Programs traced inside lower jax.random's threefry to JAX's GPU kernel, one call per draw,
+  instead of the default unrolled integer code: the same bits, much less HLO to compile.
+
+  Meant for run-once programs that draw many arrays, such as a model's init. On CPU JAX uses its
+  own (rolled) lowering either way, so the flag changes nothing there.
+  """
+  old = bool(getattr(jax.config, THREEFRY_KERNEL_FLAG))
+  jax.config.update(THREEFRY_KERNEL_FLAG, bool(enabled))
+  try:
+    yield
+  finally:
+    jax.config.update(THREEFRY_KERNEL_FLAG, old)
 
 
 def enable_compile_cache(path: str) -> Path:

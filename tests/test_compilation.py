@@ -4,6 +4,7 @@ import subprocess
 import sys
 import textwrap
 
+import chex
 import jax
 import jax.numpy as jnp
 import pytest
@@ -95,3 +96,80 @@ def test_a_second_cache_dir_in_one_process_takes_effect(tmp_path):
   out = subprocess.run([sys.executable, "-c", SWITCH, str(a), str(b)], capture_output=True,
                        text=True, check=True).stdout.split()
   assert out == ["1", "1"]
+
+
+# ---- threefry's GPU kernel for run-once programs (the model init) ----------------------------
+
+def test_threefry_gpu_kernel_flag_is_scoped_and_keeps_the_bits():
+  from mjx_octo.compilation import THREEFRY_KERNEL_FLAG, threefry_gpu_kernel
+
+  before = getattr(jax.config, THREEFRY_KERNEL_FLAG)
+  draw = lambda k: jax.random.normal(k, (257, 3))  # noqa: E731
+  with threefry_gpu_kernel():
+    assert getattr(jax.config, THREEFRY_KERNEL_FLAG) is True
+    inside = jax.jit(draw)(jax.random.PRNGKey(3))
+  assert getattr(jax.config, THREEFRY_KERNEL_FLAG) == before
+  with pytest.raises(RuntimeError, match="boom"):
+    with threefry_gpu_kernel():
+      raise RuntimeError("boom")
+  assert getattr(jax.config, THREEFRY_KERNEL_FLAG) == before  # restored on an error too
+  with threefry_gpu_kernel(False):
+    assert getattr(jax.config, THREEFRY_KERNEL_FLAG) is False
+  chex.assert_trees_all_equal(inside, jax.jit(draw)(jax.random.PRNGKey(3)))
+
+
+def _micro_octo():
+  """octo_cpu cut to 1 layer of width 32 (its cameras and T5): a second's compile, not 25."""
+  from mjx_octo.octo import load_config, make_example_batch
+
+  cfg = load_config("octo_cpu")
+  m = cfg["model"]
+  m["token_embedding_size"] = 32
+  m["transformer_kwargs"].update(num_layers=1, mlp_dim=64, num_attention_heads=2)
+  for tok in m["observation_tokenizers"].values():
+    tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
+  m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
+  return cfg, make_example_batch(cfg, window_size=2)
+
+
+def test_model_init_same_params_with_either_lowering_and_falls_back(monkeypatch, caplog):
+  import logging
+
+  from mjx_octo.octo import OctoModel
+  from mjx_octo.octo import octo_model
+
+  cfg, batch = _micro_octo()
+  logger = "mjx_octo.octo.octo_model"
+  monkeypatch.setenv(octo_model.INIT_RNG_KERNEL_ENV, "0")
+  with caplog.at_level(logging.INFO, logger=logger):
+    default = OctoModel.from_config(cfg, batch).params
+  assert "(threefry default lowering)" in caplog.text
+  monkeypatch.delenv(octo_model.INIT_RNG_KERNEL_ENV)
+  caplog.clear()
+  with caplog.at_level(logging.INFO, logger=logger):
+    kernel = OctoModel.from_config(cfg, batch).params
+  assert "(threefry kernel)" in caplog.text
+  chex.assert_trees_all_equal(kernel, default)
+
+  # a jaxlib whose GPU plugin lacks the kernel fails to compile it: warn, then the default
+  real, calls = octo_model._compile_once, []
+
+  def fail_first(lowered):
+    calls.append(1)
+    if len(calls) == 1:
+      raise RuntimeError("No registered implementation for FFI custom call cu_threefry2x32_ffi")
+    return real(lowered)
+
+  monkeypatch.setattr(octo_model, "_compile_once", fail_first)
+  caplog.clear()
+  with caplog.at_level(logging.INFO, logger=logger):
+    fallback = OctoModel.from_config(cfg, batch).params
+  assert len(calls) == 2
+  assert "GPU threefry kernel failed (RuntimeError: No registered implementation" in caplog.text
+  assert "(threefry default lowering)" in caplog.text
+  chex.assert_trees_all_equal(fallback, default)
+  monkeypatch.setenv(octo_model.INIT_RNG_KERNEL_ENV, "0")  # asked for the default: no retry
+  calls.clear()
+  with pytest.raises(RuntimeError, match="No registered implementation"):
+    OctoModel.from_config(cfg, batch)
+  assert len(calls) == 1

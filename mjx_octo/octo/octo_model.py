@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from mjx_octo.compilation import threefry_gpu_kernel
 from mjx_octo.octo import checkpoint as ckpt
 from mjx_octo.octo import hf_config
 from mjx_octo.octo.components.tokenizers import LanguageTokenizer, is_precomputed_language
@@ -29,6 +30,8 @@ from mjx_octo.octo.octo_module import OctoModule
 from mjx_octo.octo.spec import UnknownModuleError, check_known, is_spec
 
 log = logging.getLogger(__name__)
+# "0" compiles the init with JAX's default threefry lowering (for side-by-side timing)
+INIT_RNG_KERNEL_ENV = "MJX_OCTO_INIT_RNG_KERNEL"
 Data = Mapping[str, Any]
 
 
@@ -192,23 +195,39 @@ class OctoModel:
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[:1], dict(example_batch))
     obs, task = batch["observation"], batch["task"]
     rng = jax.random.PRNGKey(0) if rng is None else rng
-    # The init's three phases are timed: on a GPU the build took ~100 s (2026-12-21), and the
-    # log is how a device run says which phase it was.
-    t0 = time.perf_counter()
-    lowered = jax.jit(lambda r: module.init(r, obs, task, obs["timestep_pad_mask"],
-                                            train=False)).lower(rng)
-    t1 = time.perf_counter()
-    compiled = _compile_once(lowered)
-    t2 = time.perf_counter()
-    params = jax.block_until_ready(compiled(rng)["params"])
-    init_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
+    # The init's three phases are timed: on an H200 the build took ~100 s, 93.0 s of it the
+    # XLA compile of this init (octo-tiny, 2026-12-22), whose every param draw unrolls threefry
+    # in the default GPU lowering; JAX's threefry kernel gives the same bits from less HLO.
+    kernel = os.environ.get(INIT_RNG_KERNEL_ENV, "1") != "0"
+
+    def init(kernel: bool) -> tuple[Any, tuple[float, float, float]]:
+      t0 = time.perf_counter()
+      with threefry_gpu_kernel(kernel):
+        lowered = jax.jit(lambda r: module.init(r, obs, task, obs["timestep_pad_mask"],
+                                                train=False)).lower(rng)
+      t1 = time.perf_counter()
+      compiled = _compile_once(lowered)
+      t2 = time.perf_counter()
+      params = jax.block_until_ready(compiled(rng)["params"])
+      return params, (t1 - t0, t2 - t1, time.perf_counter() - t2)
+
+    try:
+      params, init_s = init(kernel)
+    except Exception as e:  # noqa: BLE001 - a jaxlib without the kernel: the default lowering
+      if not kernel:
+        raise
+      log.warning("OctoModel init with JAX's GPU threefry kernel failed (%s: %s); compiling "
+                  "the default lowering", type(e).__name__, str(e)[:200])
+      kernel = False
+      params, init_s = init(kernel)
     if isinstance(text_processor, str) and text_processor == "config":
       text_processor = make_text_processor(config, t5_configs=t5)
     model = cls(module=module, text_processor=text_processor, config=config, params=params,
                 example_batch=batch, dataset_statistics=dataset_statistics, t5_configs=t5)
     (log.warning if verbose else log.info)(
         "OctoModel: %d params (%d without hf_model); init lowered in %.1f s, compiled in %.1f s, "
-        "ran in %.1f s", param_count(params, None), param_count(params), *init_s)
+        "ran in %.1f s (threefry %s)", param_count(params, None), param_count(params), *init_s,
+        "kernel" if kernel else "default lowering")
     return model
 
   @classmethod
