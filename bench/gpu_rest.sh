@@ -19,6 +19,9 @@ set -u
 R=/tmp/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
+# the model build with JAX's threefry GPU kernel against the default lowering, fresh processes,
+# and whether both give bit-identical params (new on 2026-12-22, unmeasured on a GPU)
+stage init 240 python3 bench/bench_init.py --presets octo_tiny --out $R/bench_init.json
 # octo-base's 25K-step time (issue 5 names an H100; its only row is an H200's, 2026-12-20); octo-small
 # (2026-12-21) and octo-tiny (2026-12-22) were measured on an H200
 stage_ft_bench 240 octo_base
@@ -40,5 +43,5 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in ft_bench octo_b256 render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
+for f in init ft_bench octo_b256 render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
   2>/dev/null | cut -c1-220; done

@@ -11,7 +11,7 @@ import collections
 import contextlib
 import threading
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import jax
 import jax.monitoring
@@ -25,23 +25,25 @@ CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: "lower"}
 
 
-THREEFRY_KERNEL_FLAG = "jax_threefry_gpu_kernel_lowering"
+THREEFRY_KERNEL_TARGET = "threefry2x32_ffi"  # the kernel's custom-call name, after a platform prefix
 
 
-@contextlib.contextmanager
-def threefry_gpu_kernel(enabled: bool = True) -> Iterator[None]:
-  """Programs traced inside lower jax.random's threefry to JAX's GPU kernel, one call per draw,
-  instead of the default unrolled integer code: the same bits, much less HLO to compile.
+def threefry_gpu_kernel(enabled: bool = True) -> contextlib.AbstractContextManager:
+  """Programs lowered inside, in this thread, lower jax.random's threefry for GPU to JAX's own
+  kernel, one call per draw, instead of the default unrolled integer code: the same bits (the
+  kernel was JAX's default GPU lowering until 0.4.27), far less HLO to compile.
 
-  Meant for run-once programs that draw many arrays, such as a model's init. On CPU JAX uses its
-  own (rolled) lowering either way, so the flag changes nothing there.
+  Meant for run-once programs that draw many arrays, such as a model's init. CPU lowering is the
+  same either way. JAX keeps the flag (``jax_threefry_gpu_kernel_lowering``) as a thread-local
+  config state with no public context manager; where a JAX lacks it, or with ``enabled``
+  False, this leaves JAX's setting as it is.
   """
-  old = bool(getattr(jax.config, THREEFRY_KERNEL_FLAG))
-  jax.config.update(THREEFRY_KERNEL_FLAG, bool(enabled))
-  try:
-    yield
-  finally:
-    jax.config.update(THREEFRY_KERNEL_FLAG, old)
+  from jax._src import config as jax_config  # the state behind jax.config, in 0.10 and 0.11
+
+  state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
+  if state is None or not enabled:
+    return contextlib.nullcontext()
+  return state(True)
 
 
 def enable_compile_cache(path: str) -> Path:

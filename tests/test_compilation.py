@@ -4,7 +4,6 @@ import subprocess
 import sys
 import textwrap
 
-import chex
 import jax
 import jax.numpy as jnp
 import pytest
@@ -100,76 +99,110 @@ def test_a_second_cache_dir_in_one_process_takes_effect(tmp_path):
 
 # ---- threefry's GPU kernel for run-once programs (the model init) ----------------------------
 
-def test_threefry_gpu_kernel_flag_is_scoped_and_keeps_the_bits():
-  from mjx_octo.compilation import THREEFRY_KERNEL_FLAG, threefry_gpu_kernel
+def _cuda_hlo(fn, *args) -> str:
+  """``fn`` lowered for CUDA, which needs no GPU: the lowering rule is what the flag picks."""
+  return jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
 
-  before = getattr(jax.config, THREEFRY_KERNEL_FLAG)
-  draw = lambda k: jax.random.normal(k, (257, 3))  # noqa: E731
+
+def test_threefry_gpu_kernel_changes_the_cuda_lowering_inside_only():
+  from mjx_octo.compilation import THREEFRY_KERNEL_TARGET, threefry_gpu_kernel
+
+  def draw(k):
+    return jax.random.normal(k, (257, 3))
+
+  key = jax.random.PRNGKey(3)
+  assert THREEFRY_KERNEL_TARGET not in _cuda_hlo(draw, key)
   with threefry_gpu_kernel():
-    assert getattr(jax.config, THREEFRY_KERNEL_FLAG) is True
-    inside = jax.jit(draw)(jax.random.PRNGKey(3))
-  assert getattr(jax.config, THREEFRY_KERNEL_FLAG) == before
+    assert THREEFRY_KERNEL_TARGET in _cuda_hlo(draw, key)
+    with threefry_gpu_kernel(False):  # False asks for nothing: the outer setting stays
+      assert THREEFRY_KERNEL_TARGET in _cuda_hlo(draw, key)
+  assert THREEFRY_KERNEL_TARGET not in _cuda_hlo(draw, key)
   with pytest.raises(RuntimeError, match="boom"):
     with threefry_gpu_kernel():
       raise RuntimeError("boom")
-  assert getattr(jax.config, THREEFRY_KERNEL_FLAG) == before  # restored on an error too
-  with threefry_gpu_kernel(False):
-    assert getattr(jax.config, THREEFRY_KERNEL_FLAG) is False
-  chex.assert_trees_all_equal(inside, jax.jit(draw)(jax.random.PRNGKey(3)))
+  assert THREEFRY_KERNEL_TARGET not in _cuda_hlo(draw, key)  # restored on an error too
+  seen = []  # thread-local: another thread lowering meanwhile keeps the default
+  with threefry_gpu_kernel():
+    import threading
+    t = threading.Thread(target=lambda: seen.append(_cuda_hlo(draw, key)))
+    t.start()
+    t.join()
+  assert THREEFRY_KERNEL_TARGET not in seen[0]
 
 
-def _micro_octo():
-  """octo_cpu cut to 1 layer of width 32 (its cameras and T5): a second's compile, not 25."""
-  from mjx_octo.octo import load_config, make_example_batch
-
-  cfg = load_config("octo_cpu")
-  m = cfg["model"]
-  m["token_embedding_size"] = 32
-  m["transformer_kwargs"].update(num_layers=1, mlp_dim=64, num_attention_heads=2)
-  for tok in m["observation_tokenizers"].values():
-    tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
-  m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
-  return cfg, make_example_batch(cfg, window_size=2)
-
-
-def test_model_init_same_params_with_either_lowering_and_falls_back(monkeypatch, caplog):
+def test_model_init_asks_for_the_kernel_on_gpu_only(monkeypatch, caplog):
+  """from_config's choice, with the compile stubbed (the lowering is real; no GPU is needed)."""
+  import contextlib
   import logging
 
   from mjx_octo.octo import OctoModel
   from mjx_octo.octo import octo_model
 
   cfg, batch = _micro_octo()
-  logger = "mjx_octo.octo.octo_model"
-  monkeypatch.setenv(octo_model.INIT_RNG_KERNEL_ENV, "0")
-  with caplog.at_level(logging.INFO, logger=logger):
-    default = OctoModel.from_config(cfg, batch).params
-  assert "(threefry default lowering)" in caplog.text
+  shapes = OctoModel.abstract_params(cfg, batch)
+  fake_params = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+  monkeypatch.setattr(octo_model, "_compile_once",
+                      lambda lowered: (lambda rng: {"params": fake_params}))
+  asked = []
+  real_ctx = octo_model.threefry_gpu_kernel
+
+  @contextlib.contextmanager
+  def spy(enabled=True):
+    asked.append(enabled)
+    with real_ctx(enabled):
+      yield
+
+  monkeypatch.setattr(octo_model, "threefry_gpu_kernel", spy)
+
+  def build():
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="mjx_octo.octo.octo_model"):
+      OctoModel.from_config(cfg, batch)
+    return asked.pop(), caplog.text
+
+  enabled, text = build()  # this CPU: never
+  assert enabled is False and "(threefry: cpu default lowering)" in text
+  monkeypatch.setattr(octo_model.jax, "default_backend", lambda: "gpu")
+  monkeypatch.setattr(octo_model, "_kernel_works", {"gpu": True})  # as if the probe ran
+  enabled, text = build()
+  assert enabled is True and "(threefry: GPU kernel)" in text
+  for off in ("0", "false", " Off "):
+    monkeypatch.setenv(octo_model.INIT_RNG_KERNEL_ENV, off)
+    assert build()[0] is False
   monkeypatch.delenv(octo_model.INIT_RNG_KERNEL_ENV)
-  caplog.clear()
-  with caplog.at_level(logging.INFO, logger=logger):
-    kernel = OctoModel.from_config(cfg, batch).params
-  assert "(threefry kernel)" in caplog.text
-  chex.assert_trees_all_equal(kernel, default)
+  monkeypatch.setattr(octo_model, "_kernel_works", {"gpu": False})  # the probe failed
+  assert build()[0] is False
 
-  # a jaxlib whose GPU plugin lacks the kernel fails to compile it: warn, then the default
-  real, calls = octo_model._compile_once, []
 
-  def fail_first(lowered):
-    calls.append(1)
-    if len(calls) == 1:
-      raise RuntimeError("No registered implementation for FFI custom call cu_threefry2x32_ffi")
-    return real(lowered)
+def test_kernel_probe_failure_warns_once_and_falls_back(monkeypatch, caplog):
+  import logging
 
-  monkeypatch.setattr(octo_model, "_compile_once", fail_first)
-  caplog.clear()
-  with caplog.at_level(logging.INFO, logger=logger):
-    fallback = OctoModel.from_config(cfg, batch).params
-  assert len(calls) == 2
-  assert "GPU threefry kernel failed (RuntimeError: No registered implementation" in caplog.text
-  assert "(threefry default lowering)" in caplog.text
-  chex.assert_trees_all_equal(fallback, default)
-  monkeypatch.setenv(octo_model.INIT_RNG_KERNEL_ENV, "0")  # asked for the default: no retry
-  calls.clear()
-  with pytest.raises(RuntimeError, match="No registered implementation"):
-    OctoModel.from_config(cfg, batch)
-  assert len(calls) == 1
+  from mjx_octo.octo import octo_model
+
+  monkeypatch.setattr(octo_model.jax, "default_backend", lambda: "gpu")
+  monkeypatch.setattr(octo_model, "_kernel_works", {})
+  calls = []
+
+  def no_kernel(enabled=True):
+    calls.append(enabled)
+    raise RuntimeError("No registered implementation for FFI custom call cu_threefry2x32_ffi")
+
+  monkeypatch.setattr(octo_model, "threefry_gpu_kernel", no_kernel)
+  with caplog.at_level(logging.WARNING, logger="mjx_octo.octo.octo_model"):
+    assert octo_model.init_rng_kernel() is False
+    assert octo_model.init_rng_kernel() is False  # remembered: no second probe
+  assert calls == [True]
+  assert caplog.text.count("did not compile or run here (RuntimeError: No registered") == 1
+  monkeypatch.setattr(octo_model, "threefry_gpu_kernel", lambda enabled=True: __import__(
+      "contextlib").nullcontext())
+  monkeypatch.setattr(octo_model, "_kernel_works", {})
+  assert octo_model.init_rng_kernel() is True  # a probe that compiles and runs
+
+
+def _micro_octo():
+  """octo_cpu cut to 1 layer of width 32 (its cameras and T5), with its example batch."""
+  from mjx_octo.octo import load_config, make_example_batch
+  from test_finetune_data import shrink_octo
+
+  cfg = shrink_octo(load_config("octo_cpu"))
+  return cfg, make_example_batch(cfg, window_size=2)

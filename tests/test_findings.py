@@ -214,14 +214,10 @@ def micro_model(path: Path) -> Path:
   """The smoke preset's model (octo_cpu, else octo_tiny) cut to 1 layer of width 32: the same
   cameras and input sizes, a fraction of the compile time."""
   from mjx_octo.octo import load_config
+  from test_finetune_data import shrink_octo
 
-  cfg = load_config("octo_cpu" if (REPO / "configs" / "octo_cpu.json").exists() else "octo_tiny")
-  m = cfg["model"]
-  m["token_embedding_size"] = 32
-  m["transformer_kwargs"].update(num_layers=1, mlp_dim=64, num_attention_heads=2)
-  for tok in m["observation_tokenizers"].values():
-    tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
-  m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
+  cfg = shrink_octo(load_config(
+      "octo_cpu" if (REPO / "configs" / "octo_cpu.json").exists() else "octo_tiny"))
   path.write_text(json.dumps(cfg))
   return path
 

@@ -235,6 +235,18 @@ def test_crop_full_box_is_identity_and_jitter_neutral_is_identity():
 # (test_finetune_resume / _parallel / _e2e import these: one micro model and dataset recipe)
 
 
+def shrink_octo(cfg: dict) -> dict:
+  """An Octo preset cut to width 32 and 1 transformer layer (same cameras, inputs and T5): the
+  same program structure for a fraction of the compile time. Changes ``cfg`` and returns it."""
+  m = cfg["model"]
+  m["token_embedding_size"] = 32
+  m["transformer_kwargs"].update(num_layers=1, mlp_dim=64, num_attention_heads=2)
+  for tok in m["observation_tokenizers"].values():
+    tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
+  m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
+  return cfg
+
+
 def micro_model_preset(path, t5_dir=None, sizes=(32, 16)):
   """A CPU-sized Octo preset: configs/octo_tiny.json shrunk (width 32, 1 layer, 1-layer T5).
 
@@ -253,14 +265,8 @@ def micro_model_preset(path, t5_dir=None, sizes=(32, 16)):
       "num_layers": 1, "num_heads": 2, "relative_attention_num_buckets": 32,
       "relative_attention_max_distance": 128, "layer_norm_epsilon": 1e-6,
       "feed_forward_proj": "relu", "is_gated_act": False, "dense_act_fn": "relu"}))
-  cfg = load_config("octo_tiny")
-  m = cfg["model"]
-  m["token_embedding_size"] = 32
-  m["transformer_kwargs"].update(num_layers=1, mlp_dim=64, num_attention_heads=2)
-  for tok in m["observation_tokenizers"].values():
-    tok["kwargs"]["encoder"]["kwargs"] = {"features": [32, 32, 32, 32], "num_features": 32}
-  m["task_tokenizers"]["language"]["kwargs"]["encoder"] = str(t5)
-  m["heads"]["action"]["kwargs"]["hidden_dim"] = 32
+  cfg = shrink_octo(load_config("octo_tiny"))
+  cfg["model"]["task_tokenizers"]["language"]["kwargs"]["encoder"] = str(t5)
   cfg["dataset_kwargs"]["frame_transform_kwargs"]["resize_size"] = {
       "primary": [sizes[0], sizes[0]], "wrist": [sizes[1], sizes[1]]}
   path.write_text(json.dumps(cfg))

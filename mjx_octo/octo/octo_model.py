@@ -30,8 +30,10 @@ from mjx_octo.octo.octo_module import OctoModule
 from mjx_octo.octo.spec import UnknownModuleError, check_known, is_spec
 
 log = logging.getLogger(__name__)
-# "0" compiles the init with JAX's default threefry lowering (for side-by-side timing)
+# "0" (or false/no/off) compiles a GPU init with JAX's default threefry lowering (side by side)
 INIT_RNG_KERNEL_ENV = "MJX_OCTO_INIT_RNG_KERNEL"
+_OFF = {"0", "false", "no", "off"}
+_kernel_works: dict[str, bool] = {}  # backend -> whether a probe draw compiled and ran
 Data = Mapping[str, Any]
 
 
@@ -198,36 +200,24 @@ class OctoModel:
     # The init's three phases are timed: on an H200 the build took ~100 s, 93.0 s of it the
     # XLA compile of this init (octo-tiny, 2026-12-22), whose every param draw unrolls threefry
     # in the default GPU lowering; JAX's threefry kernel gives the same bits from less HLO.
-    kernel = os.environ.get(INIT_RNG_KERNEL_ENV, "1") != "0"
-
-    def init(kernel: bool) -> tuple[Any, tuple[float, float, float]]:
-      t0 = time.perf_counter()
-      with threefry_gpu_kernel(kernel):
-        lowered = jax.jit(lambda r: module.init(r, obs, task, obs["timestep_pad_mask"],
-                                                train=False)).lower(rng)
-      t1 = time.perf_counter()
-      compiled = _compile_once(lowered)
-      t2 = time.perf_counter()
-      params = jax.block_until_ready(compiled(rng)["params"])
-      return params, (t1 - t0, t2 - t1, time.perf_counter() - t2)
-
-    try:
-      params, init_s = init(kernel)
-    except Exception as e:  # noqa: BLE001 - a jaxlib without the kernel: the default lowering
-      if not kernel:
-        raise
-      log.warning("OctoModel init with JAX's GPU threefry kernel failed (%s: %s); compiling "
-                  "the default lowering", type(e).__name__, str(e)[:200])
-      kernel = False
-      params, init_s = init(kernel)
+    kernel = init_rng_kernel()
+    t0 = time.perf_counter()
+    with threefry_gpu_kernel(kernel):
+      lowered = jax.jit(lambda r: module.init(r, obs, task, obs["timestep_pad_mask"],
+                                              train=False)).lower(rng)
+    t1 = time.perf_counter()
+    compiled = _compile_once(lowered)
+    t2 = time.perf_counter()
+    params = jax.block_until_ready(compiled(rng)["params"])
+    init_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
     if isinstance(text_processor, str) and text_processor == "config":
       text_processor = make_text_processor(config, t5_configs=t5)
     model = cls(module=module, text_processor=text_processor, config=config, params=params,
                 example_batch=batch, dataset_statistics=dataset_statistics, t5_configs=t5)
     (log.warning if verbose else log.info)(
         "OctoModel: %d params (%d without hf_model); init lowered in %.1f s, compiled in %.1f s, "
-        "ran in %.1f s (threefry %s)", param_count(params, None), param_count(params), *init_s,
-        "kernel" if kernel else "default lowering")
+        "ran in %.1f s (threefry: %s)", param_count(params, None), param_count(params), *init_s,
+        "GPU kernel" if kernel else f"{jax.default_backend()} default lowering")
     return model
 
   @classmethod
@@ -452,6 +442,26 @@ class OctoModel:
     apm = batch.get("action_pad_mask", jnp.ones_like(batch["action"], dtype=bool))
     return self.module.apply({"params": params}, obs, batch["task"], tpm, batch["action"], apm,
                              train=train, head=head, method="loss", rngs={"dropout": rng})
+
+
+def init_rng_kernel() -> bool:
+  """Whether a model init here lowers threefry to JAX's GPU kernel: on GPU, unless
+  $MJX_OCTO_INIT_RNG_KERNEL is 0, once a probe draw under it has compiled and run (a jaxlib
+  without the kernel falls back to the default lowering, with a warning, once per process)."""
+  backend = jax.default_backend()
+  if backend != "gpu" or os.environ.get(INIT_RNG_KERNEL_ENV, "1").strip().lower() in _OFF:
+    return False
+  if backend not in _kernel_works:
+    try:
+      with threefry_gpu_kernel():
+        probe = jax.jit(lambda k: jax.random.bits(k, (3, 5))).lower(jax.random.PRNGKey(0))
+      jax.block_until_ready(probe.compile()(jax.random.PRNGKey(0)))
+      _kernel_works[backend] = True
+    except Exception as e:  # noqa: BLE001 - any failure means: use the default lowering
+      log.warning("JAX's GPU threefry kernel did not compile or run here (%s: %s); model inits "
+                  "use the default lowering", type(e).__name__, str(e)[:200])
+      _kernel_works[backend] = False
+  return _kernel_works[backend]
 
 
 def _compile_once(lowered: Any) -> Any:
