@@ -1,8 +1,10 @@
 """CompileTimes sees each XLA compile by function name, and a warm persistent cache's hits."""
 
+import contextlib
 import subprocess
 import sys
 import textwrap
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -123,7 +125,6 @@ def test_threefry_gpu_kernel_changes_the_cuda_lowering_inside_only():
   assert THREEFRY_KERNEL_TARGET not in _cuda_hlo(draw, key)  # restored on an error too
   seen = []  # thread-local: another thread lowering meanwhile keeps the default
   with threefry_gpu_kernel():
-    import threading
     t = threading.Thread(target=lambda: seen.append(_cuda_hlo(draw, key)))
     t.start()
     t.join()
@@ -132,7 +133,6 @@ def test_threefry_gpu_kernel_changes_the_cuda_lowering_inside_only():
 
 def test_model_init_asks_for_the_kernel_on_gpu_only(monkeypatch, caplog):
   """from_config's choice, with the compile stubbed (the lowering is real; no GPU is needed)."""
-  import contextlib
   import logging
 
   from mjx_octo.octo import OctoModel
@@ -193,8 +193,8 @@ def test_kernel_probe_failure_warns_once_and_falls_back(monkeypatch, caplog):
     assert octo_model.init_rng_kernel() is False  # remembered: no second probe
   assert calls == [True]
   assert caplog.text.count("did not compile or run here (RuntimeError: No registered") == 1
-  monkeypatch.setattr(octo_model, "threefry_gpu_kernel", lambda enabled=True: __import__(
-      "contextlib").nullcontext())
+  monkeypatch.setattr(octo_model, "threefry_gpu_kernel",
+                      lambda enabled=True: contextlib.nullcontext())
   monkeypatch.setattr(octo_model, "_kernel_works", {})
   assert octo_model.init_rng_kernel() is True  # a probe that compiles and runs
 
