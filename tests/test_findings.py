@@ -122,6 +122,27 @@ def test_plan_from_a_preset_file(tmp_path):
     F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
 
 
+def test_plan_only_runs_the_named_variants(tmp_path):
+  preset = tmp_path / "mine.json"
+  preset.write_text(json.dumps({
+      "variants": [{"name": "Stochastic demos"}, {"name": "det demos",
+                                                  "demos": {"deterministic": True}},
+                   {"name": "overhead", "ft": {"cameras": ["primary"]}}],
+      "num_episodes": 5, "out": str(tmp_path / "o")}))
+  full = F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+  # by dir name or by name, in the preset's order whatever the order asked
+  some = F.plan(cli(F.FindingsConfig, ["--preset", str(preset), "--only", "overhead,det_demos"]))
+  assert [s["variant"]["name"] for s in some] == ["det demos", "overhead"]
+  for s, f in zip(some, full[1:]):  # the same dirs and arguments as in the full run: reusable
+    assert (s["demos_dir"], s["ft_args"], s["eval_args"]) == (f["demos_dir"], f["ft_args"],
+                                                              f["eval_args"])
+  one = F.plan(cli(F.FindingsConfig, ["--preset", str(preset), "--only", "Stochastic demos"]))
+  assert [s["variant"]["slug"] for s in one] == ["stochastic_demos"]
+  with pytest.raises(ConfigError, match=rf"--only 'wrist': no such variant in {preset} "
+                                        r"\(variants: 'Stochastic demos' \(stochastic_demos\)"):
+    F.plan(cli(F.FindingsConfig, ["--preset", str(preset), "--only", "det_demos, wrist"]))
+
+
 def test_plan_val_episodes_share_one_held_out_dataset(tmp_path):
   variants = [{"name": "a", "demos": {"num_episodes": 3}}, {"name": "b"}]
   base = ["--out", str(tmp_path / "o"), "--demo-seed", "5"]

@@ -94,6 +94,9 @@ class FindingsConfig:
   title: str = ""  # heading of FINDINGS.md
   expectation: str = ""  # what the seed found; shown next to the table
   fresh: bool = False  # delete --out first instead of reusing finished stages
+  # comma-separated variant names or dir names (e.g. "deterministic_demos"): run only these, in
+  # the preset's order; for a short lease, or one variant again. Empty: every variant
+  only: str = ""
   progress: bool = True  # tqdm bars in demos and eval
   # Overrides for every variant ({"field": value} of CollectDemosConfig / FinetuneConfig /
   # EvalConfig), and the variants themselves; set in the preset JSON.
@@ -218,6 +221,20 @@ def check_variants(variants: Sequence[Any], where: str,
   return out
 
 
+def select_variants(variants: list[dict[str, Any]], only: str, where: str) -> list[dict[str, Any]]:
+  """The variants --only names (by name or dir name), in the preset's order; all if empty."""
+  wanted = [w.strip() for w in only.split(",") if w.strip()]
+  if not wanted:
+    return variants
+  known = {key: v["slug"] for v in variants for key in (v["name"], v["slug"])}
+  unknown = [w for w in wanted if w not in known]
+  if unknown:
+    names = ", ".join(f"{v['name']!r} ({v['slug']})" for v in variants)
+    raise ConfigError(f"--only {unknown[0]!r}: no such variant in {where} (variants: {names})")
+  keep = {known[w] for w in wanted}
+  return [v for v in variants if v["slug"] in keep]
+
+
 def slugify(name: str) -> str:
   slug = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
   return slug or "variant"
@@ -310,8 +327,9 @@ def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
   from train.eval import parse_seeds
 
   where = _where(cfg)
-  variants = check_variants(cfg.variants, where,
-                            {"demos": cfg.demos, "ft": cfg.ft, "eval": cfg.eval})
+  variants = select_variants(check_variants(cfg.variants, where,
+                                           {"demos": cfg.demos, "ft": cfg.ft, "eval": cfg.eval}),
+                             cfg.only, where)
   parse_seeds(cfg.seeds)
   if cfg.num_envs < 1:
     raise ConfigError(f"--num-envs must be >= 1 (got {cfg.num_envs})")
@@ -632,6 +650,9 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
            f"with a 95% Wilson CI; mean steps over successes; final train loss = the last "
            f"`loss` in the finetune run's metrics.jsonl ({cfg.model}, {cfg.ft_preset}, "
            f"{cfg.ft_steps} steps, batch {cfg.batch_size}).")
+  if cfg.only:
+    scale += (f" Run with --only {cfg.only}: the preset's other variants are not in this "
+              f"table.")
   if val is not None and has_val(rows):
     scale += (f" Held-out loss = the last `val_loss`: the Octo loss on fixed windows of "
               f"{val['episodes']} fresh teacher episodes ({val['frames']:,} frames, seed "
