@@ -1,4 +1,5 @@
-"""Wilson intervals against published values, pooling over seeds, steps to success, tables."""
+"""Wilson intervals against published values, pooling over seeds, steps to success, tables, and
+the exact McNemar test of paired episodes."""
 
 import math
 
@@ -6,7 +7,8 @@ import numpy as np
 import pytest
 
 from mjx_octo.evaluation import tables
-from mjx_octo.evaluation.stats import pooled_stats, success_stats, wilson_interval
+from mjx_octo.evaluation.stats import (mcnemar_exact, paired_counts, pooled_stats, success_stats,
+                                      wilson_interval)
 
 # (successes, n) -> Wilson 95% interval (z = 1.96), as quoted in the literature
 # (e.g. Newcombe 1998, Brown, Cai & DasGupta 2001) and by statsmodels' proportion_confint.
@@ -77,3 +79,43 @@ def test_markdown_tables():
   assert lines[0].startswith("| policy") and set(lines[1]) <= {"|", "-"}
   assert "90.0% [59.6, 98.2]" in t and "150.0K" in t and "9/10" in t and "12.0" in t
   assert tables.fmt_params(27_042_060) == "27.0M" and tables.fmt_params(None) == "—"
+
+
+# discordant counts -> two-sided exact McNemar p; each also equals scipy.stats.binomtest(k, n).pvalue
+MCNEMAR_KNOWN = [
+    ((1, 9), 22 / 1024),  # 2 * (C(10,0) + C(10,1)) / 2^10
+    ((2, 10), 158 / 4096),  # 2 * (1 + 12 + 66) / 2^12
+    ((8, 12), 0.5034446716308594),
+    ((0, 3), 0.25),
+    ((0, 1), 1.0),  # one discordant episode cannot tell anything
+    ((5, 5), 1.0),
+    ((0, 0), 1.0),
+]
+
+
+@pytest.mark.parametrize("counts,expected", MCNEMAR_KNOWN)
+def test_mcnemar_exact_known_values(counts, expected):
+  assert mcnemar_exact(*counts) == pytest.approx(expected, rel=1e-12)
+  assert mcnemar_exact(*reversed(counts)) == pytest.approx(expected, rel=1e-12)  # symmetric
+
+
+def test_mcnemar_exact_large_counts_and_errors():
+  # hundreds of discordant pairs: exact integers, no underflow to 0 or overflow
+  p = mcnemar_exact(45, 321)
+  assert 1e-53 < p < 1e-51
+  assert mcnemar_exact(100, 197) == pytest.approx(1.917e-8, rel=1e-3)
+  # more lopsided -> smaller p at a fixed number of discordant pairs
+  ps = [mcnemar_exact(k, 40 - k) for k in range(0, 21)]
+  assert all(x < y for x, y in zip(ps, ps[1:]))
+  with pytest.raises(ValueError, match="counts must be >= 0"):
+    mcnemar_exact(-1, 3)
+
+
+def test_paired_counts():
+  a = np.array([1, 1, 0, 0, 1, 0], bool)
+  b = np.array([1, 0, 1, 0, 0, 0], bool)
+  c = paired_counts(a, b)
+  assert (c.both, c.only_a, c.only_b, c.neither, c.episodes) == (1, 2, 1, 2, 6)
+  assert c.to_dict()["p_value"] == mcnemar_exact(2, 1) == 1.0
+  with pytest.raises(ValueError, match="pair them first"):
+    paired_counts(a, b[:5])

@@ -104,3 +104,49 @@ def pooled_stats(groups: Iterable[SuccessStats | tuple]) -> SuccessStats:
   return SuccessStats(episodes=n, successes=k, rate=(k / n if n else 0.0), ci_low=lo,
                       ci_high=hi, mean_steps=mean_steps, median_steps=None,
                       mean_final_distance=fd)
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedCounts:
+  """Two policies on the same episodes: who succeeded where. Only the discordant pairs
+  (``only_a``, ``only_b``) carry evidence of a difference; McNemar's test uses just them."""
+  both: int
+  only_a: int
+  only_b: int
+  neither: int
+
+  @property
+  def episodes(self) -> int:
+    return self.both + self.only_a + self.only_b + self.neither
+
+  @property
+  def p_value(self) -> float:
+    return mcnemar_exact(self.only_a, self.only_b)
+
+  def to_dict(self) -> dict:
+    return {**dataclasses.asdict(self), "episodes": self.episodes, "p_value": self.p_value}
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+  """Two-sided exact McNemar p-value: under "no difference" each discordant episode is a fair
+  coin, so the smaller count is Binomial(only_a + only_b, 1/2); exact, because the unpaired
+  two-proportion test ignores the pairing and the chi-square form misleads at small counts."""
+  only_a, only_b = int(only_a), int(only_b)
+  if only_a < 0 or only_b < 0:
+    raise ValueError(f"mcnemar_exact: counts must be >= 0, got {only_a}, {only_b}")
+  n, k = only_a + only_b, min(only_a, only_b)
+  if n == 0 or 2 * k == n:
+    return 1.0
+  tail = sum(math.comb(n, i) for i in range(k + 1))  # exact integers: no underflow before the end
+  return min(1.0, 2 * tail / 2 ** n)
+
+
+def paired_counts(success_a: Sequence[bool] | np.ndarray,
+                  success_b: Sequence[bool] | np.ndarray) -> PairedCounts:
+  """Counts of the four outcomes over episodes given in the same order for both policies."""
+  a = np.asarray(success_a, dtype=bool).reshape(-1)
+  b = np.asarray(success_b, dtype=bool).reshape(-1)
+  if a.shape != b.shape:
+    raise ValueError(f"paired_counts: {a.size} and {b.size} episodes; pair them first")
+  return PairedCounts(both=int((a & b).sum()), only_a=int((a & ~b).sum()),
+                      only_b=int((~a & b).sum()), neither=int((~a & ~b).sum()))

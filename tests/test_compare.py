@@ -1,0 +1,84 @@
+"""train.compare: pairing two evals episode by episode, the McNemar table, and its refusals."""
+
+import json
+
+import pytest
+
+from mjx_octo.evaluation import episodes as ep_io
+from mjx_octo.evaluation.stats import mcnemar_exact
+from train import compare
+
+
+def records(policy, successes, seeds=(0, 1), shift=0.0):
+  """One record per (seed, episode); targets and starts depend on (seed, episode) only."""
+  out, i = [], 0
+  for seed in seeds:
+    for ep in range(len(successes) // len(seeds)):
+      ok = bool(successes[i])
+      i += 1
+      out.append(ep_io.EpisodeRecord(
+          policy=policy, seed=seed, episode=ep, success=ok, steps=5 if ok else 200,
+          start_distance=0.1 + 0.1 * ep, final_distance=0.03 if ok else 0.3, min_distance=0.03,
+          target=(0.3 + 0.01 * ep + shift, 0.01 * seed, 0.5), init_qpos=(0.1 * seed,) * 7))
+  return out
+
+
+def write(path, recs):
+  path.mkdir(parents=True)
+  ep_io.write_csv(path / "episodes.csv", recs)
+  return str(path)
+
+
+def test_counts_per_seed_and_distance_bin(tmp_path, capsys):
+  sa = [1, 1, 1, 0, 1, 1, 0, 0]  # seed 0 episodes 0-3, then seed 1
+  sb = [1, 0, 0, 0, 1, 0, 1, 0]
+  a = write(tmp_path / "a", records("wrist", sa))
+  # B's file lists its episodes in another order: pairing goes by (seed, episode), not by row
+  b = write(tmp_path / "b", records("overhead", sb)[::-1])
+  doc = compare.main([a, b, "--distance-bins", "0.25", "--out", str(tmp_path / "cmp")])
+  rows = {r["group"]: r for r in doc["rows"]}
+  assert (rows["all"]["both"], rows["all"]["only_a"], rows["all"]["only_b"],
+          rows["all"]["neither"]) == (2, 3, 1, 2)
+  assert rows["all"]["p_value"] == mcnemar_exact(3, 1)
+  assert (rows["seed 0"]["only_a"], rows["seed 1"]["only_a"]) == (2, 1)
+  # start distances 0.1, 0.2 (< 0.25) and 0.3, 0.4 per seed
+  near, far = rows["start < 0.25 m"], rows["start >= 0.25 m"]
+  assert near["episodes"] == far["episodes"] == 4
+  assert (near["only_a"], near["only_b"], far["only_a"], far["only_b"]) == (2, 0, 1, 1)
+  assert doc["a"]["name"] == "wrist" and doc["b"]["name"] == "overhead"
+  assert "not told apart" in doc["verdict"]
+  saved = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+  assert saved["table"] == doc["table"]
+  assert doc["table"] in (tmp_path / "cmp" / "compare.md").read_text()
+  assert capsys.readouterr().out.rstrip().endswith(doc["verdict"])
+
+
+def test_a_clear_difference_is_called_one(tmp_path):
+  n = 40
+  a = write(tmp_path / "a", records("a", [1] * n, seeds=(0,)))
+  b = write(tmp_path / "b", records("b", [0] * 30 + [1] * 10, seeds=(0,)))
+  doc = compare.main([a, b, "--names", "A", "B"])
+  assert doc["rows"][0]["only_a"] == 30 and doc["rows"][0]["p_value"] < 1e-8
+  assert doc["verdict"].startswith("A and B differ")
+  assert len(doc["rows"]) == 1  # one seed: no per-seed rows
+
+
+def test_refuses_unmatched_or_different_episodes(tmp_path):
+  a = write(tmp_path / "a", records("a", [1, 0, 1, 0]))
+  b_fewer = write(tmp_path / "fewer", records("b", [1, 0], seeds=(0,)))
+  with pytest.raises(SystemExit, match=r"2 episode\(s\) are in one file only, e.g. seed 1 "
+                                       r"episode 0 is missing from .*fewer"):
+    compare.main([a, b_fewer])
+  # --common-only keeps the shared seed 0
+  doc = compare.main([a, b_fewer, "--common-only"])
+  assert doc["rows"][0]["episodes"] == 2
+  moved = write(tmp_path / "moved", records("b", [1, 0, 1, 0], shift=0.01))
+  with pytest.raises(SystemExit, match=r"not the same episodes: seed 0 episode 0 has another "
+                                       r"target"):
+    compare.main([a, moved])
+  with pytest.raises(SystemExit, match=r"nowhere: no episodes.csv there"):
+    compare.main([a, str(tmp_path / "nowhere")])
+  with pytest.raises(SystemExit, match="give two evals"):
+    compare.main([a])
+  with pytest.raises(SystemExit, match="--distance-bins must be > 0"):
+    compare.main([a, a, "--distance-bins", "0"])

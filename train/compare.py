@@ -1,0 +1,175 @@
+"""Two evals on identical episodes, compared pair by pair: ``python -m train.compare A B``.
+
+A and B are eval dirs of ``train.eval`` (or their ``episodes.csv``). Since the same seed gives
+every policy the same targets and start states, each episode is a matched pair: the table counts
+where both, only A, only B or neither succeeded, and the exact McNemar test on the discordant
+pairs says whether the gap is more than episode-to-episode luck. That is far more sensitive than
+comparing two Wilson intervals. ``--distance-bins 0.2`` splits the counts by start distance
+(metres), to show where one policy gains. See docs/EVAL.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from mjx_octo.config import cli, write_json
+
+POSITION_TOL = 1e-5  # metres / radians: CSV floats of one episode, written by two runs
+
+
+@dataclasses.dataclass
+class CompareConfig:
+  """Paired comparison of two evals on the same episodes (python -m train.compare A B)."""
+  evals: tuple[str, ...] = ()  # two eval dirs (or episodes.csv files): A then B
+  names: tuple[str, ...] = ()  # labels for A and B; default: each file's policy name
+  distance_bins: tuple[float, ...] = ()  # start-distance edges (m) for per-bin rows, e.g. 0.2
+  # compare on the episodes both hold (seeds 0-2 of a 0-3 sweep); off: any unmatched one is an error
+  common_only: bool = False
+  out: str | None = None  # write compare.json and compare.md here; None: print only
+
+
+def episodes_path(arg: str) -> Path:
+  path = Path(arg)
+  if path.is_dir():
+    path = path / "episodes.csv"
+  if not path.exists():
+    raise SystemExit(f"train.compare: {arg}: no episodes.csv there (train.eval writes one)")
+  return path
+
+
+def load(arg: str) -> tuple[Path, dict[str, np.ndarray], str]:
+  from mjx_octo.evaluation import episodes as ep_io
+
+  path = episodes_path(arg)
+  try:
+    recs = ep_io.read_csv(path)
+  except ep_io.EpisodeSchemaError as e:
+    raise SystemExit(f"train.compare: {e}") from None
+  if not recs:
+    raise SystemExit(f"train.compare: {path}: no episodes")
+  names = sorted({r.policy for r in recs})
+  return path, ep_io.records_to_arrays(recs), names[0] if len(names) == 1 else ",".join(names)
+
+
+def pair(a: dict[str, np.ndarray], b: dict[str, np.ndarray], where_a: Path,
+         where_b: Path, common_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+  """Index arrays putting A's and B's episodes in one (seed, episode) order; refuses episodes
+  that differ in target or start state, since then the pairs would not be matched."""
+  keys_a = list(zip(a["seed"].tolist(), a["episode"].tolist()))
+  keys_b = list(zip(b["seed"].tolist(), b["episode"].tolist()))
+  for keys, where in ((keys_a, where_a), (keys_b, where_b)):
+    if len(set(keys)) != len(keys):
+      raise SystemExit(f"train.compare: {where}: a (seed, episode) appears twice")
+  index_b = {k: i for i, k in enumerate(keys_b)}
+  missing = sorted(set(keys_a) ^ set(keys_b))
+  if common_only:
+    common = set(keys_a) & set(keys_b)
+    if not common:
+      raise SystemExit(f"train.compare: {where_a} and {where_b} share no (seed, episode)")
+    keys_a = [k if k in common else None for k in keys_a]
+    missing = []
+  if missing:
+    seed, ep = missing[0]
+    side = where_b if (seed, ep) in set(keys_a) else where_a
+    raise SystemExit(
+        f"train.compare: {len(missing)} episode(s) are in one file only, e.g. seed {seed} "
+        f"episode {ep} is missing from {side}; evaluate both with the same --seeds and "
+        f"--num-envs")
+  kept = [i for i, k in enumerate(keys_a) if k is not None]
+  ia = np.array(sorted(kept, key=lambda i: keys_a[i]), dtype=np.int64)
+  ib = np.array([index_b[keys_a[i]] for i in ia], dtype=np.int64)
+  for field in ("target", "init_qpos"):
+    bad = np.abs(a[field][ia] - b[field][ib]).max(axis=1) > POSITION_TOL
+    if bad.any():
+      i = int(ia[np.argmax(bad)])
+      raise SystemExit(
+          f"train.compare: not the same episodes: seed {keys_a[i][0]} episode {keys_a[i][1]} has "
+          f"another {field} in {where_a} than in {where_b} ({int(bad.sum())} episodes differ); "
+          f"were they made with other env settings?")
+  return ia, ib
+
+
+def bin_labels(start: np.ndarray, edges: Sequence[float]) -> list[tuple[str, np.ndarray]]:
+  edges = sorted(float(e) for e in edges)
+  if not edges:
+    return []
+  bounds = [-np.inf, *edges, np.inf]
+  out = []
+  for lo, hi in zip(bounds[:-1], bounds[1:]):
+    label = (f"start < {hi:g} m" if lo == -np.inf else f"start >= {lo:g} m" if hi == np.inf
+             else f"{lo:g} <= start < {hi:g} m")
+    out.append((label, (start >= lo) & (start < hi)))
+  return out
+
+
+def _row(label: str, counts: Any) -> list[str]:
+  n = counts.episodes
+  rate_a = (counts.both + counts.only_a) / n if n else 0.0
+  rate_b = (counts.both + counts.only_b) / n if n else 0.0
+  return [label, str(n), f"{100 * rate_a:.1f}%", f"{100 * rate_b:.1f}%", str(counts.both),
+          str(counts.only_a), str(counts.only_b), str(counts.neither), f"{counts.p_value:.2g}"]
+
+
+def run(cfg: CompareConfig) -> dict[str, Any]:
+  from mjx_octo.evaluation.stats import paired_counts
+  from mjx_octo.evaluation.tables import markdown_table
+
+  if len(cfg.evals) != 2:
+    raise SystemExit(f"train.compare: give two evals, A and B (got {len(cfg.evals)})")
+  if cfg.names and len(cfg.names) != 2:
+    raise SystemExit(f"train.compare: --names takes two labels (got {len(cfg.names)})")
+  if any(e <= 0 for e in cfg.distance_bins):
+    raise SystemExit(f"train.compare: --distance-bins must be > 0 m (got {cfg.distance_bins})")
+  (pa, a, name_a), (pb, b, name_b) = load(cfg.evals[0]), load(cfg.evals[1])
+  name_a, name_b = cfg.names or (name_a, name_b)
+  ia, ib = pair(a, b, pa, pb, cfg.common_only)
+  sa, sb = a["success"][ia], b["success"][ib]
+  start = a["start_distance"][ia]
+  seeds = a["seed"][ia]
+  groups = [("all", np.ones_like(sa))]
+  groups += [(f"seed {s}", seeds == s) for s in sorted(set(seeds.tolist()))] if len(
+      set(seeds.tolist())) > 1 else []
+  groups += bin_labels(start, cfg.distance_bins)
+  rows = [(label, paired_counts(sa[m], sb[m])) for label, m in groups]
+  header = ["episodes", "n", f"A: {name_a}", f"B: {name_b}", "both", "only A", "only B",
+            "neither", "McNemar p"]
+  table = markdown_table(header, [_row(label, c) for label, c in rows])
+  total = rows[0][1]
+  verdict = (f"A and B differ (p = {total.p_value:.2g} < 0.05): {total.only_a} episodes succeed "
+             f"only with A, {total.only_b} only with B" if total.p_value < 0.05 else
+             f"not told apart (p = {total.p_value:.2g}): {total.only_a} episodes succeed only "
+             f"with A, {total.only_b} only with B")
+  doc = {"a": {"name": name_a, "episodes": str(pa)}, "b": {"name": name_b, "episodes": str(pb)},
+         "rows": [{"group": label, **c.to_dict()} for label, c in rows], "table": table,
+         "verdict": verdict, "distance_bins": list(cfg.distance_bins)}
+  if cfg.out:
+    out = Path(cfg.out)
+    write_json(out / "compare.json", doc)
+    md = [f"# {name_a} (A) against {name_b} (B), paired by episode", "",
+          f"A: `{pa}`  ", f"B: `{pb}`", "", table, "", verdict + ".", ""]
+    tmp = out / ".compare.md.tmp"
+    tmp.write_text("\n".join(md))
+    tmp.replace(out / "compare.md")
+    print(f"[compare] wrote {out}/compare.json, compare.md")
+  print(f"A = {name_a} ({pa})\nB = {name_b} ({pb})\n\n{table}\n\n{verdict}", flush=True)
+  return doc
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+  argv = list(sys.argv[1:] if argv is None else argv)
+  # positional A B, as in the usage line, become --evals A B
+  pos = []
+  while argv and not argv[0].startswith("-"):
+    pos.append(argv.pop(0))
+  if pos:
+    argv = ["--evals", *pos, *argv]
+  return run(cli(CompareConfig, argv, description=__doc__))
+
+
+if __name__ == "__main__":
+  main()
