@@ -621,6 +621,28 @@ def loss_note(rows: Sequence[Mapping[str, Any]], key: str = "final_loss",
           f"the {noun} loss does not rank the policies.")
 
 
+def paired_notes(rows: list[dict[str, Any]]) -> str:
+  """Each later variant against the first, episode by episode (the evals share their episodes),
+  with the exact McNemar p; stored in the rows as ``paired_vs_first``."""
+  from mjx_octo.evaluation.stats import paired_counts
+  from train.compare import load, pair
+
+  if len(rows) < 2:
+    return ""
+  first = rows[0]
+  pa, a, _ = load(first["eval"]["dir"])
+  notes = []
+  for r in rows[1:]:
+    pb, b, _ = load(r["eval"]["dir"])
+    ia, ib = pair(a, b, pa, pb)
+    c = paired_counts(a["success"][ia], b["success"][ib])
+    r["paired_vs_first"] = {"against": first["variant"], **c.to_dict()}
+    notes.append(f"{c.only_b} episodes succeed only with {r['variant']!r} and {c.only_a} only "
+                 f"with {first['variant']!r} ({c.both} both, {c.neither} neither; exact "
+                 f"McNemar p = {c.p_value:.2g})")
+  return "Paired by episode: " + "; ".join(notes) + "."
+
+
 def loss_notes(rows: Sequence[Mapping[str, Any]]) -> str:
   """The train-loss line, then the held-out-loss line when the finetunes logged one."""
   notes = [loss_note(rows)]
@@ -644,6 +666,7 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   argv = list(argv if argv is not None else sys.argv[1:])
   command = "python -m train.findings " + shlex.join(argv)
   note = loss_notes(rows)
+  paired = paired_notes(rows)
   eps = rows[0]["eval"]
   scale = (f"{len(eps['seeds'])} seed(s) ({', '.join(map(str, eps['seeds']))}) x {eps['num_envs']} "
            f"episodes per variant, identical episodes for every variant; success pooled over seeds "
@@ -663,6 +686,8 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   if cfg.expectation:
     md += [f"Expected: {cfg.expectation}", ""]
   md += [table, "", scale, ""]
+  if paired:
+    md += [paired, ""]
   if note:
     md += [note, ""]
   if png is not None:
@@ -674,12 +699,15 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   doc = {"title": cfg.title, "expectation": cfg.expectation, "preset": cfg.preset,
          "command": command, "table": table, "columns": table_columns(rows), "rows": rows,
          "val_demos": val,
-         "loss_note": note, "plot": png.name if png else None, "config": to_dict(cfg),
+         "loss_note": note, "paired_note": paired,
+         "plot": png.name if png else None, "config": to_dict(cfg),
          "teacher": teacher_dir(cfg), "device": device, "date": date, "wall_s": wall_s}
   write_json(out / "findings.json", doc)
   print(f"\n[findings] wrote {out}/: FINDINGS.md, findings.json"
         f"{', ' + png.name if png else ''}; per variant: <variant>/ft, <variant>/eval; demos/")
   print(f"\n{cfg.title or 'Findings'}: {scale}\n")
+  if paired:
+    print(paired + "\n")
   if note:
     print(note + "\n")
   print(table, flush=True)
