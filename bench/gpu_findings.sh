@@ -13,7 +13,9 @@
 # Usage on the device:  source bench/device_env.sh && FINDING=finding_cameras DEADLINE=540 \
 #   bash bench/gpu_findings.sh      (the same command again for the next call)
 # A shorter lease: FINDINGS_ARGS="--ft-steps 12000" (any train.findings flag; the run dir's name
-# carries them, and train.findings refuses to reuse stages made with other arguments).
+# carries them, and train.findings refuses to reuse stages made with other arguments), or one
+# variant: FINDINGS_ARGS="--ft-steps 12000 --only deterministic_demos", then pair it with an
+# earlier run on the same seeds and recipe by `python -m train.compare A B` (docs/EVAL.md).
 # $OUT/findings_<name>.tgz holds the experiment's small files: tables, logs, metrics, plots, configs.
 set -u
 FINDING=${FINDING:-finding_cameras}
