@@ -45,8 +45,13 @@ def test_counts_per_seed_and_distance_bin(tmp_path, capsys):
   near, far = rows["start < 0.25 m"], rows["start >= 0.25 m"]
   assert near["episodes"] == far["episodes"] == 4
   assert (near["only_a"], near["only_b"], far["only_a"], far["only_b"]) == (2, 0, 1, 1)
+  # an edge on a start distance puts it in the upper bin; repeated edges are one edge
+  edge = {r["group"]: r["episodes"] for r in compare.main(
+      [a, b, "--distance-bins", "0.3", "0.3"])["rows"]}
+  assert (edge["start < 0.3 m"], edge["start >= 0.3 m"]) == (4, 4)
   assert doc["a"]["name"] == "wrist" and doc["b"]["name"] == "overhead"
-  assert "not told apart" in doc["verdict"]
+  assert "not told apart" in doc["verdict"] and "both hold" not in doc["verdict"]
+  assert doc["episodes_compared"] == doc["episodes_a"] == doc["episodes_b"] == 8
   saved = json.loads((tmp_path / "cmp" / "compare.json").read_text())
   assert saved["table"] == doc["table"]
   assert doc["table"] in (tmp_path / "cmp" / "compare.md").read_text()
@@ -69,9 +74,16 @@ def test_refuses_unmatched_or_different_episodes(tmp_path):
   with pytest.raises(SystemExit, match=r"2 episode\(s\) are in one file only, e.g. seed 1 "
                                        r"episode 0 is missing from .*fewer"):
     compare.main([a, b_fewer])
-  # --common-only keeps the shared seed 0
+  with pytest.raises(SystemExit, match=r"seed 1 episode 0 is missing from .*fewer"):
+    compare.main([b_fewer, a])  # as A or as B: the file that lacks it is named
+  # --common-only keeps the shared seed 0, and says what it dropped
   doc = compare.main([a, b_fewer, "--common-only"])
-  assert doc["rows"][0]["episodes"] == 2
+  assert doc["rows"][0]["episodes"] == doc["episodes_compared"] == 2
+  assert doc["verdict"].endswith("compared on the 2 episodes both hold (A has 4, B 2)")
+  twice = write(tmp_path / "curve", records("b", [1, 0]) + records("b", [0, 1])[:1])
+  with pytest.raises(SystemExit, match=r"curve/episodes.csv: seed 0 episode 0 appears more "
+                                       r"than once; a --training-curve"):
+    compare.main([a, twice])
   moved = write(tmp_path / "moved", records("b", [1, 0, 1, 0], shift=0.01))
   with pytest.raises(SystemExit, match=r"not the same episodes: seed 0 episode 0 has another "
                                        r"target"):
@@ -80,5 +92,6 @@ def test_refuses_unmatched_or_different_episodes(tmp_path):
     compare.main([a, str(tmp_path / "nowhere")])
   with pytest.raises(SystemExit, match="give two evals"):
     compare.main([a])
-  with pytest.raises(SystemExit, match="--distance-bins must be > 0"):
-    compare.main([a, a, "--distance-bins", "0"])
+  for bad in ("0", "nan"):
+    with pytest.raises(SystemExit, match="--distance-bins must be > 0"):
+      compare.main([a, a, "--distance-bins", bad])

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from mjx_octo.evaluation import tables
-from mjx_octo.evaluation.stats import (mcnemar_exact, paired_counts, pooled_stats, success_stats,
-                                      wilson_interval)
+from mjx_octo.evaluation.stats import (fmt_p, mcnemar_exact, paired_counts, pooled_stats,
+                                      success_stats, wilson_interval)
 
 # (successes, n) -> Wilson 95% interval (z = 1.96), as quoted in the literature
 # (e.g. Newcombe 1998, Brown, Cai & DasGupta 2001) and by statsmodels' proportion_confint.
@@ -81,7 +81,7 @@ def test_markdown_tables():
   assert tables.fmt_params(27_042_060) == "27.0M" and tables.fmt_params(None) == "—"
 
 
-# discordant counts -> two-sided exact McNemar p; each also equals scipy.stats.binomtest(k, n).pvalue
+# discordant counts -> two-sided exact McNemar p (scipy's binomtest agrees: the test below)
 MCNEMAR_KNOWN = [
     ((1, 9), 22 / 1024),  # 2 * (C(10,0) + C(10,1)) / 2^10
     ((2, 10), 158 / 4096),  # 2 * (1 + 12 + 66) / 2^12
@@ -109,6 +109,17 @@ def test_mcnemar_exact_large_counts_and_errors():
   assert all(x < y for x, y in zip(ps, ps[1:]))
   with pytest.raises(ValueError, match="counts must be >= 0"):
     mcnemar_exact(-1, 3)
+
+
+def test_mcnemar_exact_equals_scipys_binomial_test():
+  stats = pytest.importorskip("scipy.stats")
+  for a in range(0, 30, 3):
+    for b in range(0, 30, 4):
+      if a + b:
+        assert mcnemar_exact(a, b) == pytest.approx(stats.binomtest(a, a + b).pvalue, rel=1e-9)
+  # past the float range the exact value underflows to 0, shown as such, never as "0"
+  assert mcnemar_exact(0, 1100) == 0.0 and fmt_p(mcnemar_exact(0, 1100)) == "< 1e-300"
+  assert fmt_p(mcnemar_exact(45, 321)) == "1.7e-52"
 
 
 def test_paired_counts():

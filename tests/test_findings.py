@@ -314,19 +314,23 @@ def test_paired_note_against_the_first_variant(tmp_path):
   """Later variants are paired with the first by (seed, episode), whatever the row order."""
   from mjx_octo.evaluation import episodes as ep_io
 
-  def eval_dir(name, successes):
+  def eval_dir(name, successes, reverse):
     d = tmp_path / name
     d.mkdir()
     recs = [ep_io.EpisodeRecord(policy=name, seed=0, episode=i, success=bool(s), steps=9,
                                 start_distance=0.2, final_distance=0.1, min_distance=0.1,
                                 target=(0.3, 0.01 * i, 0.5), init_qpos=(0.0,) * 7)
             for i, s in enumerate(successes)]
-    ep_io.write_csv(d / "episodes.csv", recs[::-1])
+    ep_io.write_csv(d / "episodes.csv", recs[::-1] if reverse else recs)
     return {"variant": name, "eval": {"dir": str(d)}}
 
-  rows = [eval_dir("both", [1, 1, 1, 0, 0]), eval_dir("overhead", [1, 0, 0, 0, 1])]
+  rows = [eval_dir("both", [1, 1, 1, 0, 0], False), eval_dir("overhead", [1, 0, 0, 0, 1], True)]
   note = F.paired_notes(rows)
   assert note == ("Paired by episode: 1 episodes succeed only with 'overhead' and 2 only with "
                   "'both' (1 both, 1 neither; exact McNemar p = 1)."), note
   assert rows[1]["paired_vs_first"]["only_a"] == 2 and "paired_vs_first" not in rows[0]
   assert F.paired_notes(rows[:1]) == ""
+  # a pairing that fails is said in the note, never an exit that loses the finished run's report
+  rows.append({"variant": "gone", "eval": {"dir": str(tmp_path / "gone")}})
+  note = F.paired_notes(rows)
+  assert "'gone' not paired with 'both' (train.compare: " in note and "no episodes.csv" in note

@@ -11,13 +11,16 @@ comparing two Wilson intervals. ``--distance-bins 0.2`` splits the counts by sta
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import tyro
 
 from mjx_octo.config import cli, write_json
+from mjx_octo.evaluation.stats import fmt_p
 
 POSITION_TOL = 1e-5  # metres / radians: CSV floats of one episode, written by two runs
 
@@ -25,7 +28,7 @@ POSITION_TOL = 1e-5  # metres / radians: CSV floats of one episode, written by t
 @dataclasses.dataclass
 class CompareConfig:
   """Paired comparison of two evals on the same episodes (python -m train.compare A B)."""
-  evals: tuple[str, ...] = ()  # two eval dirs (or episodes.csv files): A then B
+  evals: tyro.conf.Positional[tuple[str, ...]] = ()  # two eval dirs (or episodes.csv files): A B
   names: tuple[str, ...] = ()  # labels for A and B; default: each file's policy name
   distance_bins: tuple[float, ...] = ()  # start-distance edges (m) for per-bin rows, e.g. 0.2
   # compare on the episodes both hold (seeds 0-2 of a 0-3 sweep); off: any unmatched one is an error
@@ -64,7 +67,11 @@ def pair(a: dict[str, np.ndarray], b: dict[str, np.ndarray], where_a: Path,
   keys_b = list(zip(b["seed"].tolist(), b["episode"].tolist()))
   for keys, where in ((keys_a, where_a), (keys_b, where_b)):
     if len(set(keys)) != len(keys):
-      raise SystemExit(f"train.compare: {where}: a (seed, episode) appears twice")
+      seen: set = set()
+      seed, ep = next(k for k in keys if k in seen or seen.add(k))
+      raise SystemExit(
+          f"train.compare: {where}: seed {seed} episode {ep} appears more than once; a "
+          f"--training-curve eval holds one row per checkpoint: compare one checkpoint's eval")
   index_b = {k: i for i, k in enumerate(keys_b)}
   missing = sorted(set(keys_a) ^ set(keys_b))
   if common_only:
@@ -98,6 +105,7 @@ def bin_labels(start: np.ndarray, edges: Sequence[float]) -> list[tuple[str, np.
   edges = sorted(float(e) for e in edges)
   if not edges:
     return []
+  edges = sorted(set(edges))
   bounds = [-np.inf, *edges, np.inf]
   out = []
   for lo, hi in zip(bounds[:-1], bounds[1:]):
@@ -112,7 +120,7 @@ def _row(label: str, counts: Any) -> list[str]:
   rate_a = (counts.both + counts.only_a) / n if n else 0.0
   rate_b = (counts.both + counts.only_b) / n if n else 0.0
   return [label, str(n), f"{100 * rate_a:.1f}%", f"{100 * rate_b:.1f}%", str(counts.both),
-          str(counts.only_a), str(counts.only_b), str(counts.neither), f"{counts.p_value:.2g}"]
+          str(counts.only_a), str(counts.only_b), str(counts.neither), fmt_p(counts.p_value)]
 
 
 def run(cfg: CompareConfig) -> dict[str, Any]:
@@ -123,11 +131,13 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     raise SystemExit(f"train.compare: give two evals, A and B (got {len(cfg.evals)})")
   if cfg.names and len(cfg.names) != 2:
     raise SystemExit(f"train.compare: --names takes two labels (got {len(cfg.names)})")
-  if any(e <= 0 for e in cfg.distance_bins):
+  if not all(math.isfinite(e) and e > 0 for e in cfg.distance_bins):
     raise SystemExit(f"train.compare: --distance-bins must be > 0 m (got {cfg.distance_bins})")
   (pa, a, name_a), (pb, b, name_b) = load(cfg.evals[0]), load(cfg.evals[1])
   name_a, name_b = cfg.names or (name_a, name_b)
   ia, ib = pair(a, b, pa, pb, cfg.common_only)
+  coverage = (f"compared on the {ia.size} episodes both hold (A has {a['seed'].size}, B "
+              f"{b['seed'].size})" if ia.size < max(a["seed"].size, b["seed"].size) else "")
   sa, sb = a["success"][ia], b["success"][ib]
   start = a["start_distance"][ia]
   seeds = a["seed"][ia]
@@ -140,13 +150,17 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
             "neither", "McNemar p"]
   table = markdown_table(header, [_row(label, c) for label, c in rows])
   total = rows[0][1]
-  verdict = (f"A and B differ (p = {total.p_value:.2g} < 0.05): {total.only_a} episodes succeed "
-             f"only with A, {total.only_b} only with B" if total.p_value < 0.05 else
-             f"not told apart (p = {total.p_value:.2g}): {total.only_a} episodes succeed only "
+  verdict = (f"A and B differ (p = {fmt_p(total.p_value)} < 0.05): {total.only_a} episodes "
+             f"succeed only with A, {total.only_b} only with B" if total.p_value < 0.05 else
+             f"not told apart (p = {fmt_p(total.p_value)}): {total.only_a} episodes succeed only "
              f"with A, {total.only_b} only with B")
+  if coverage:
+    verdict += f"; {coverage}"
   doc = {"a": {"name": name_a, "episodes": str(pa)}, "b": {"name": name_b, "episodes": str(pb)},
          "rows": [{"group": label, **c.to_dict()} for label, c in rows], "table": table,
-         "verdict": verdict, "distance_bins": list(cfg.distance_bins)}
+         "verdict": verdict, "distance_bins": list(cfg.distance_bins),
+         "common_only": cfg.common_only, "episodes_a": int(a["seed"].size),
+         "episodes_b": int(b["seed"].size), "episodes_compared": int(ia.size)}
   if cfg.out:
     out = Path(cfg.out)
     write_json(out / "compare.json", doc)
@@ -162,12 +176,6 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
   argv = list(sys.argv[1:] if argv is None else argv)
-  # positional A B, as in the usage line, become --evals A B
-  pos = []
-  while argv and not argv[0].startswith("-"):
-    pos.append(argv.pop(0))
-  if pos:
-    argv = ["--evals", *pos, *argv]
   return run(cli(CompareConfig, argv, description=__doc__))
 
 

@@ -624,22 +624,29 @@ def loss_note(rows: Sequence[Mapping[str, Any]], key: str = "final_loss",
 def paired_notes(rows: list[dict[str, Any]]) -> str:
   """Each later variant against the first, episode by episode (the evals share their episodes),
   with the exact McNemar p; stored in the rows as ``paired_vs_first``."""
-  from mjx_octo.evaluation.stats import paired_counts
+  from mjx_octo.evaluation.stats import fmt_p, paired_counts
   from train.compare import load, pair
 
   if len(rows) < 2:
     return ""
   first = rows[0]
-  pa, a, _ = load(first["eval"]["dir"])
+  try:
+    pa, a, _ = load(first["eval"]["dir"])
+  except SystemExit as e:
+    return f"Not paired by episode ({e})."
   notes = []
   for r in rows[1:]:
-    pb, b, _ = load(r["eval"]["dir"])
-    ia, ib = pair(a, b, pa, pb)
+    try:  # a note: never lose the finished run's report over it
+      pb, b, _ = load(r["eval"]["dir"])
+      ia, ib = pair(a, b, pa, pb)
+    except SystemExit as e:
+      notes.append(f"{r['variant']!r} not paired with {first['variant']!r} ({e})")
+      continue
     c = paired_counts(a["success"][ia], b["success"][ib])
     r["paired_vs_first"] = {"against": first["variant"], **c.to_dict()}
     notes.append(f"{c.only_b} episodes succeed only with {r['variant']!r} and {c.only_a} only "
                  f"with {first['variant']!r} ({c.both} both, {c.neither} neither; exact "
-                 f"McNemar p = {c.p_value:.2g})")
+                 f"McNemar p = {fmt_p(c.p_value)})")
   return "Paired by episode: " + "; ".join(notes) + "."
 
 
@@ -673,7 +680,7 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
            f"with a 95% Wilson CI; mean steps over successes; final train loss = the last "
            f"`loss` in the finetune run's metrics.jsonl ({cfg.model}, {cfg.ft_preset}, "
            f"{cfg.ft_steps} steps, batch {cfg.batch_size}).")
-  if cfg.only:
+  if cfg.only and len(rows) < len(cfg.variants):
     scale += (f" Run with --only {cfg.only}: the preset's other variants are not in this "
               f"table.")
   if val is not None and has_val(rows):

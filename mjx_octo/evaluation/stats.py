@@ -137,8 +137,17 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
   n, k = only_a + only_b, min(only_a, only_b)
   if n == 0 or 2 * k == n:
     return 1.0
-  tail = sum(math.comb(n, i) for i in range(k + 1))  # exact integers: no underflow before the end
+  term = tail = 1  # C(n, 0); then C(n, i + 1) = C(n, i) (n - i) / (i + 1), exact integers
+  for i in range(k):
+    term = term * (n - i) // (i + 1)
+    tail += term
+  # beyond ~1075 one-sided pairs the exact value is below the smallest float: 0.0 (fmt_p: "< 1e-300")
   return min(1.0, 2 * tail / 2 ** n)
+
+
+def fmt_p(p: float) -> str:
+  """A p-value for tables: two significant digits; an underflowed 0.0 as "< 1e-300"."""
+  return "< 1e-300" if p < 1e-300 else f"{p:.2g}"
 
 
 def paired_counts(success_a: Sequence[bool] | np.ndarray,
