@@ -12,7 +12,9 @@
 # Each flag set is probed first; a set this XLA rejects skips its rows and says so.
 # Measured (docs/device_runs/2026-12-22b_h100_sac_cold_demo_mode/call1_gpu_sac_cold, H100, with
 # NAMES="shipped_1 brax_twice_1 parallel_1 shipped_2 parallel_2"): shipped 98.1 s and 103.4 s,
-# brax_twice's second eval 17-22 s later than shipped's, parallel rejected.
+# brax_twice's second eval 17-22 s later than shipped's, parallel rejected. On a second H100
+# (docs/device_runs/2026-12-22c_h100_sac_cold_findings25k): shipped 49.2 s and 49.5 s, noautotune
+# 52.0/49.2, o0 56.6, fast 54.6/55.3: the flags do not help, and the host sets the compile time.
 # Each launch runs to the end of its 300K steps and its final eval, ~110-125 s (2026-12-22's
 # launches were cut at 120 s, before their summary lines), so a stage may take 150 s and four
 # launches fit a DEADLINE=540 call; the time to success is read from the eval lines either way.
@@ -53,7 +55,9 @@ launch() {  # launch NAME: a cold SAC launch, out in R/NAME, its own fresh cache
       "${PROBE_LOG[$add]}" | head -1))" | tee -a "$R/stages.txt"; return; fi
   case "$name" in
     brax_twice*) MJX_OCTO_BRAX_EVAL_ONCE=0 stage_sac "$name" "$SECS" "$XLA_CACHE.$name" ;;
-    *) XLA_FLAGS="${XLA_FLAGS:-} $add" stage_sac "$name" "$SECS" "$XLA_CACHE.$name" ;;
+    *) local flags; flags=$(echo "${XLA_FLAGS:-} $add" | xargs)  # XLA reads a blank value as a file name
+       if [ -n "$flags" ]; then XLA_FLAGS="$flags" stage_sac "$name" "$SECS" "$XLA_CACHE.$name"
+       else stage_sac "$name" "$SECS" "$XLA_CACHE.$name"; fi ;;
   esac
 }
 for n in $NAMES; do launch "$n"; done
