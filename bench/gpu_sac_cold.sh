@@ -8,16 +8,19 @@
 #   o0*         - shipped with XLA_FLAGS=--xla_backend_optimization_level=0 (LLVM's cheapest
 #                 codegen: training is ~1.5 s of the launch, compiling ~70 s);
 #   fast*       - both flags;
-#   parallel*   - XLA's parallel LLVM compilation flags (JAX 0.11.2's XLA no longer knows them).
+#   parallel*   - XLA's compilation parallelism over the host's cores (its LLVM-module twin is
+#                 unknown to JAX 0.11.2's XLA; whether this one is, the probe says).
 # Each flag set is probed first; a set this XLA rejects skips its rows and says so.
 # Measured (docs/device_runs/2026-12-22b_h100_sac_cold_demo_mode/call1_gpu_sac_cold, H100, with
 # NAMES="shipped_1 brax_twice_1 parallel_1 shipped_2 parallel_2"): shipped 98.1 s and 103.4 s,
-# brax_twice's second eval 17-22 s later than shipped's, parallel rejected. On a second H100
+# brax_twice's second eval 17-22 s later than shipped's, parallel (then with its LLVM-module
+# twin flag) rejected. On a second H100
 # (docs/device_runs/2026-12-22c_h100_sac_cold_findings25k): shipped 49.2 s and 49.5 s, noautotune
 # 52.0/49.2, o0 56.6, fast 54.6/55.3: the flags do not help, and the host sets the compile time.
-# Each launch runs to the end of its 300K steps and its final eval, ~110-125 s (2026-12-22's
-# launches were cut at 120 s, before their summary lines), so a stage may take 150 s and four
-# launches fit a DEADLINE=540 call; the time to success is read from the eval lines either way.
+# Each launch runs to the end of its 300K steps and its final eval: 63-77 s on the fast host,
+# ~110-125 s on the slow one (whose launches were cut at 120 s, before their summary lines), so a
+# stage may take 150 s and four launches fit a DEADLINE=540 call; the time to success is read
+# from the eval lines either way.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=540 bash bench/gpu_sac_cold.sh
 #   (NAMES="..." picks launches and their order, as many as DEADLINE reaches)
 # The table is printed last; full logs are in $OUT/sac_cold.tgz.
@@ -25,15 +28,14 @@ set -u
 : "${OUT:?set OUT, the output dir of the device call}"
 R=/tmp/sac_cold PACK=sac_cold
 source bench/gpu_lib.sh
-NAMES=${NAMES:-"shipped_1 fast_1 o0_1 noautotune_1"}
+NAMES=${NAMES:-"shipped_1 parallel_1 shipped_2 parallel_2"}
 SECS=${SECS:-150}
 flags_for() {  # the XLA_FLAGS a launch name adds
   case "$1" in
     noautotune*) echo "--xla_gpu_autotune_level=0" ;;
     o0*) echo "--xla_backend_optimization_level=0" ;;
     fast*) echo "--xla_gpu_autotune_level=0 --xla_backend_optimization_level=0" ;;
-    parallel*) echo "--xla_gpu_enable_llvm_module_compilation_parallelism=true" \
-      "--xla_gpu_force_compilation_parallelism=$(nproc)" ;;
+    parallel*) echo "--xla_gpu_force_compilation_parallelism=$(nproc)" ;;
   esac
 }
 declare -A PROBED PROBE_LOG  # flag set -> 0 (accepted) or 1, and its probe's log: one probe each
