@@ -20,9 +20,10 @@ stage_render() { stage render 60 python3 bench/bench_render.py --backend egl --w
 XLA_CACHE=/tmp/xla_cache_$PACK
 rm -rf "$XLA_CACHE"
 stage_sac() {  # stage_sac [NAME [SECONDS [CACHE]]]: the default teacher, out in R/NAME
-  local name=${1:-sac} secs=${2:-120} cache=${3:-$XLA_CACHE}
+  local name=${1:-sac} secs=${2:-120} cache=${3:-$XLA_CACHE} more
+  read -ra more <<< "${SAC_ARGS:-}"  # SAC_ARGS="--flag value ...": train.sac_brax flags to add
   stage "$name" "$secs" python3 -m train.sac_brax --preset sac_default \
-    --compile-cache "$cache" --out "$R/$name"; }
+    --compile-cache "$cache" --out "$R/$name" ${more[@]+"${more[@]}"}; }
 stage_ft_bench() {  # stage_ft_bench SECONDS PRESETS: finetune steps/s at batch 16
   stage ft_bench "$1" python3 bench/bench_finetune.py --presets "$2" --batch-sizes 16 \
     --steps 200 --steps-per-call 10 --out "$R/bench_ft.json"; }

@@ -9,7 +9,12 @@
 #                 codegen: training is ~1.5 s of the launch, compiling ~70 s);
 #   fast*       - both flags;
 #   parallel*   - XLA's compilation parallelism over the host's cores (its LLVM-module twin is
-#                 unknown to JAX 0.11.2's XLA; whether this one is, the probe says).
+#                 unknown to JAX 0.11.2's XLA; whether this one is, the probe says);
+#   noprefill*  - shipped with --min-replay-size 0: brax's prefill program then has no steps, so
+#                 XLA drops its loop (on the CPU, 4 envs and 32-unit nets, it compiled in 0.06 s
+#                 instead of 17.2 s, beside the training epoch's 25.8 s), and training starts
+#                 on an empty replay buffer,
+#                 which may cost evals: the row says whether it still reaches >= 0.99 sooner.
 # Each flag set is probed first; a set this XLA rejects skips its rows and says so.
 # Measured (docs/device_runs/2026-12-22b_h100_sac_cold_demo_mode/call1_gpu_sac_cold, H100, with
 # NAMES="shipped_1 brax_twice_1 parallel_1 shipped_2 parallel_2"): shipped 98.1 s and 103.4 s,
@@ -28,7 +33,7 @@ set -u
 : "${OUT:?set OUT, the output dir of the device call}"
 R=/tmp/sac_cold PACK=sac_cold
 source bench/gpu_lib.sh
-NAMES=${NAMES:-"shipped_1 parallel_1 shipped_2 parallel_2"}
+NAMES=${NAMES:-"shipped_1 parallel_1 noprefill_1 shipped_2 parallel_2 noprefill_2"}
 SECS=${SECS:-150}
 flags_for() {  # the XLA_FLAGS a launch name adds
   case "$1" in
@@ -55,12 +60,16 @@ launch() {  # launch NAME: a cold SAC launch, out in R/NAME, its own fresh cache
   if [ -n "$add" ] && ! known "$add" "$name"; then
     echo "$name skipped: this XLA rejects $add ($(grep -o 'Unknown flag[^.]*' \
       "${PROBE_LOG[$add]}" | head -1))" | tee -a "$R/stages.txt"; return; fi
-  case "$name" in
-    brax_twice*) MJX_OCTO_BRAX_EVAL_ONCE=0 stage_sac "$name" "$SECS" "$XLA_CACHE.$name" ;;
-    *) local flags; flags=$(echo "${XLA_FLAGS:-} $add" | xargs)  # XLA reads a blank value as a file name
-       if [ -n "$flags" ]; then XLA_FLAGS="$flags" stage_sac "$name" "$SECS" "$XLA_CACHE.$name"
-       else stage_sac "$name" "$SECS" "$XLA_CACHE.$name"; fi ;;
-  esac
+  local once=1 words; [[ "$name" == brax_twice* ]] && once=0
+  read -ra words <<< "${XLA_FLAGS:-} $add"  # XLA reads a blank XLA_FLAGS as a file name: no blanks
+  local more=""; [[ "$name" == noprefill* ]] && more="--min-replay-size 0"
+  if (( ${#words[@]} )); then
+    XLA_FLAGS="${words[*]}" MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$more" \
+      stage_sac "$name" "$SECS" "$XLA_CACHE.$name"
+  else
+    (unset XLA_FLAGS; MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$more" \
+      stage_sac "$name" "$SECS" "$XLA_CACHE.$name")
+  fi
 }
 for n in $NAMES; do launch "$n"; done
 pack
@@ -79,5 +88,6 @@ for f in $NAMES; do
 print(d['train_compile'].get('programs_by_function', {}).get('jit(generate_eval_unroll)', '?'))" \
     "$R/$f/train_summary.json" 2>/dev/null)
   change=$(flags_for "$f"); [[ "$f" == brax_twice* ]] && change="MJX_OCTO_BRAX_EVAL_ONCE=0"
+  [[ "$f" == noprefill* ]] && change="--min-replay-size 0"
   echo "| $f | ${change:-none} | ${first:-none} | ${comp:-?} | ${n:-?} |"
 done

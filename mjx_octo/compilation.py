@@ -46,13 +46,24 @@ def threefry_gpu_kernel(enabled: bool = True) -> contextlib.AbstractContextManag
   return state(True)
 
 
-def enable_compile_cache(path: str) -> Path:
+CACHE_OFF = ("none", "off", "false", "no", "0", "")  # --compile-cache values that mean no cache
+
+
+def enable_compile_cache(path: str | None) -> Path | None:
   """Persistent XLA cache: a rerun (or a resume) skips the compiles it has seen.
 
   Only programs that took at least 1 s to compile are written. JAX binds its disk cache at
   the first compile after a directory is set, so a new directory also resets that binding;
   otherwise a second run in the same process would keep writing to the first directory.
+  None or a word of ``CACHE_OFF`` (``--compile-cache none``, as users type it, not a directory
+  named "none") turns the cache off, also where an earlier stage of the process turned it on.
   """
+  if path is None or path.strip().lower() in CACHE_OFF:
+    if jax.config.jax_compilation_cache_dir is not None:
+      jax.config.update("jax_compilation_cache_dir", None)
+      from jax.experimental.compilation_cache import compilation_cache
+      compilation_cache.reset_cache()
+    return None
   cache = Path(path).expanduser()
   if jax.config.jax_compilation_cache_dir != str(cache):
     jax.config.update("jax_compilation_cache_dir", str(cache))

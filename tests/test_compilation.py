@@ -100,6 +100,35 @@ def test_a_second_cache_dir_in_one_process_takes_effect(tmp_path):
   assert out == ["1", "1"]
 
 
+OFF = textwrap.dedent("""
+    import os, sys, jax, jax.numpy as jnp
+    from pathlib import Path
+    from mjx_octo.compilation import enable_compile_cache
+    def unrolled(x, n):
+      for i in range(n):
+        x = jnp.tanh(x * 1.01 + i)
+      return x
+    x = jnp.ones((64,))
+    os.chdir(sys.argv[2])
+    for word, n in ((sys.argv[1], 200), ("none", 201), ("OFF", 202), (None, 203)):
+      got = enable_compile_cache(word)
+      jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+      jax.jit(unrolled, static_argnums=1)(x, n).block_until_ready()
+      print(got is None, jax.config.jax_compilation_cache_dir is None)
+    print(len([p for p in Path(sys.argv[1]).iterdir() if p.name.startswith("jit_unrolled")]),
+          sorted(p.name for p in Path(sys.argv[2]).iterdir()))
+""")
+
+
+def test_an_off_word_turns_the_cache_off_even_after_a_directory(tmp_path):
+  """`--compile-cache none` once made a cache directory named "none" in the working dir."""
+  cwd = tmp_path / "cwd"
+  cwd.mkdir()
+  out = subprocess.run([sys.executable, "-c", OFF, str(tmp_path / "a"), str(cwd)],
+                       capture_output=True, text=True, check=True).stdout.splitlines()
+  assert out == ["False False", "True True", "True True", "True True", "1 []"]
+
+
 # ---- threefry's GPU kernel for run-once programs (the model init) ----------------------------
 
 def _cuda_hlo(fn, *args) -> str:

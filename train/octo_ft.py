@@ -425,8 +425,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   _setup_logging()
   t_start = time.perf_counter()
   cfg.validate()
-  if cfg.compile_cache:
-    enable_compile_cache(cfg.compile_cache)
+  enable_compile_cache(cfg.compile_cache)
   parallel.maybe_initialize_distributed()
   mesh = parallel.make_mesh()
   per_device = parallel.check_batch_size(cfg.batch_size, mesh)

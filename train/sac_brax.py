@@ -46,7 +46,7 @@ class SacBraxArgs(SacConfig):
   eval_seed: int = 12345
   """Key of the final / --eval-only evaluation (targets and action noise)."""
   compile_cache: str | None = "~/.cache/mjx_octo/jax"
-  """Persistent XLA cache dir shared with train.octo_ft (None: off). A warm cache
+  """Persistent XLA cache dir shared with train.octo_ft (none or off: off). A warm cache
   shortens the next launch; train_summary.json's train_compile.cache_hits counts the
   programs read back."""
 
@@ -121,9 +121,9 @@ def run_train(args: SacBraxArgs, t_launch: float, command: str = "") -> dict[str
   _log(f"device {_device()} | num_envs {cfg.num_envs} | {cfg.num_timesteps:,} steps | "
        f"batch {cfg.batch_size} x {cfg.grad_updates_per_step} updates/step "
        f"(replay ratio {replay_ratio(cfg):.1f}) | out {out}")
-  if args.compile_cache:
-    _log(f"XLA compile cache {enable_compile_cache(args.compile_cache)} "
-         "(--compile-cache None: off)")
+  cache = enable_compile_cache(args.compile_cache)
+  _log(f"XLA compile cache {cache} (--compile-cache none: off)" if cache else
+       "XLA compile cache off")
   writer = SummaryWriter(str(out / "tb"))
   try:
     env = make_env(cfg.episode_length)

@@ -80,7 +80,7 @@ class FinetuneConfig:
   # XLA's; einsum (the exact reference numerics) on CPU.
   attention_impl: Literal["auto", "einsum", "xla", "cudnn"] = "auto"
   remat: bool = False  # rematerialise each transformer block in the backward pass (memory)
-  compile_cache: str | None = "~/.cache/mjx_octo/jax"  # persistent XLA cache; None = off
+  compile_cache: str | None = "~/.cache/mjx_octo/jax"  # persistent XLA cache; none or off: off
   # --- data placement
   data_on_device: Literal["auto", "yes", "no"] = "auto"  # "no" = host prefetch, same batches
   device_memory_fraction: float = 0.5  # "auto": put the dataset on device if it fits in this share
