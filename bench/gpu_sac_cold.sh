@@ -13,15 +13,15 @@
 #   noprefill*  - shipped with --min-replay-size 0: brax's prefill program then has no steps, so
 #                 XLA drops its loop (on the CPU, 4 envs and 32-unit nets, it compiled in 0.06 s
 #                 instead of 17.2 s, beside the training epoch's 25.8 s), and training starts
-#                 on an empty replay buffer,
-#                 which may cost evals: the row says whether it still reaches >= 0.99 sooner.
+#                 on an empty replay buffer, which may cost evals: the row says whether it
+#                 still reaches >= 0.99 sooner.
 # Each flag set is probed first; a set this XLA rejects skips its rows and says so.
 # Measured (docs/device_runs/2026-12-22b_h100_sac_cold_demo_mode/call1_gpu_sac_cold, H100, with
 # NAMES="shipped_1 brax_twice_1 parallel_1 shipped_2 parallel_2"): shipped 98.1 s and 103.4 s,
 # brax_twice's second eval 17-22 s later than shipped's, parallel (then with its LLVM-module
 # twin flag) rejected. On a second H100
 # (docs/device_runs/2026-12-22c_h100_sac_cold_findings25k): shipped 49.2 s and 49.5 s, noautotune
-# 52.0/49.2, o0 56.6, fast 54.6/55.3: the flags do not help, and the host sets the compile time.
+# 52.0/49.2, o0 56.6, fast 54.6/55.3: the flags do not help, and the host likely sets the compile time.
 # Each launch runs to the end of its 300K steps and its final eval: 63-77 s on the fast host,
 # ~110-125 s on the slow one (whose launches were cut at 120 s, before their summary lines), so a
 # stage may take 150 s and four launches fit a DEADLINE=540 call; the time to success is read
