@@ -5,7 +5,7 @@
 # Everything lands in /tmp/run and is tarred (without the image dataset) into $OUT/all.tgz
 # after every stage; the stage table and key lines are printed last.
 set -u
-R=/tmp/run PACK=all
+R=${BENCH_TMP:-/tmp}/run PACK=all
 source bench/gpu_lib.sh
 stage_sac
 # the "about 60K images" scale: this teacher needs ~3 steps an episode, so 10K episodes

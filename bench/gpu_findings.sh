@@ -20,9 +20,9 @@
 set -u
 FINDING=${FINDING:-finding_cameras}
 T0=$(date +%s)
-ARGS=(${FINDINGS_ARGS:-})
+read -ra ARGS <<< "${FINDINGS_ARGS:-}"
 TAG=$(echo "${FINDINGS_ARGS:-}" | tr -c 'A-Za-z0-9_.\n-' '_' | sed 's/^[-_]*//')
-F=/tmp/findings/$FINDING${TAG:+_$TAG}  # kept on a warm machine between calls, never under R of gpu_lib.sh
+F=${BENCH_TMP:-/tmp}/findings/$FINDING${TAG:+_$TAG}  # kept on a warm machine between calls, never under R of gpu_lib.sh
 mkdir -p "$F"
 python3 - "$FINDING" "$F/device_preset.json" <<'EOF'
 import json, sys

@@ -14,7 +14,7 @@
 # DEMO_EPISODES (300, the seed's count) sets the demos: this teacher's episodes are ~3 frames, so
 # 300 episodes are ~900 frames, and on CPU 10x the episodes lifted octo_cpu from 12% to 58%.
 set -u
-R=/tmp/ft PACK=ft
+R=${BENCH_TMP:-/tmp}/ft PACK=ft
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 SEEDS=${SEEDS:-0,1,2}  # the teacher; Octo runs seed 0, then MORE_SEEDS
@@ -23,7 +23,7 @@ stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher 
 # 100 fresh episodes on other targets (seed 7919) for the held-out loss beside the train loss
 stage val_demos 40 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
   --num-episodes 100 --seed 7919 --out $R/val --gl-backend egl --no-progress
-VAL=(); [ -f $R/val/meta.json ] && VAL=(--val-dataset $R/val)
+VAL=(); [ -f $R/val/meta.json ] && VAL=(--val-dataset "$R/val")
 stage ft $(( ${FT_SECS:-120} + 130 )) python3 -m train.octo_ft --preset ft_default --dataset $R/demos \
   --model ${FT_MODEL:-octo_small} --time-limit-s ${FT_SECS:-120} --steps-per-call 50 \
   --num-envs 0 --checkpoint-every 2000 --log-every 500 --no-progress --out $R/ft "${VAL[@]}"

@@ -10,8 +10,8 @@
 # that call then ends after the teacher's eval, and this one does Octo's.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_ft_more.sh
 set -u
-R=/tmp/ft_more PACK=ft_more
-FT=${FT:-/tmp/ft/ft}
+R=${BENCH_TMP:-/tmp}/ft_more PACK=ft_more
+FT=${FT:-${BENCH_TMP:-/tmp}/ft/ft}
 source bench/gpu_lib.sh
 if [ ! -d "$FT/checkpoints" ]; then
   echo "gpu_ft_more: no $FT/checkpoints on this machine: run bench/gpu_ft.sh first (FT=DIR to point elsewhere)"
@@ -34,7 +34,7 @@ stage eval_zero ${ZERO_SECS:-400} python3 -m train.eval --policy octo-zero-shot 
   --num-envs 256 --gl-backend egl --no-progress --video-episodes 0 --out $R/eval_zero \
   --name "Octo zero-shot (untrained head)"
 stage_octo_ablations $FT
-done_evals=$(for d in /tmp/ft/eval_teacher $R/eval_octo_1024 $R/eval_zero $R/eval_octo_k16 \
+done_evals=$(for d in ${BENCH_TMP:-/tmp}/ft/eval_teacher $R/eval_octo_1024 $R/eval_zero $R/eval_octo_k16 \
   $R/eval_octo_ensemble $R/eval_octo_official; do [ -f $d/summary.json ] && echo $d; done)
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack

@@ -2,6 +2,8 @@
 # Each stage runs under its own time limit, cut to what is left of DEADLINE (seconds since
 # T0), so a failure or overrun in one stage still leaves the others' numbers. After every
 # stage the run dir R is tarred (without datasets or checkpoints) into $OUT/<name>.tgz.
+# Run dirs sit under BENCH_TMP (default /tmp), which tests/test_device_scripts.py points at a
+# temp dir to run these scripts on the CPU against a stand-in python3.
 T0=$(date +%s)
 rm -rf "$R"  # a warm machine may hold an earlier call's run: no stale rows or resumes
 mkdir -p "$R/logs"
@@ -17,7 +19,7 @@ stage_render() { stage render 60 python3 bench/bench_render.py --backend egl --w
   --readback sync,pbo --out "$R/bench_render.json"; }
 # SAC's persistent compile cache: fresh each call, so its time to success is a cold launch's
 # (a warm, reused machine would otherwise keep ~/.cache/mjx_octo/jax); outside R, not packed
-XLA_CACHE=/tmp/xla_cache_$PACK
+XLA_CACHE=${BENCH_TMP:-/tmp}/xla_cache_$PACK
 rm -rf "$XLA_CACHE"
 stage_sac() {  # stage_sac [NAME [SECONDS [CACHE]]]: the default teacher, out in R/NAME
   local name=${1:-sac} secs=${2:-120} cache=${3:-$XLA_CACHE} more

@@ -4,7 +4,7 @@
 # Usage on the device (carry [".osmesa"]):
 #   source bench/osmesa_env.sh && DEADLINE=300 bash bench/gpu_osmesa.sh
 set -u
-R=/tmp/osmesa_run PACK=osmesa
+R=${BENCH_TMP:-/tmp}/osmesa_run PACK=osmesa
 source bench/gpu_lib.sh
 stage render_osmesa 180 python3 bench/bench_render.py --backend osmesa --workers 1,4,8,16 \
   --frames-per-worker 60 --out "$R/bench_render_osmesa.json"

@@ -16,7 +16,7 @@
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 # A short lease, one stage only:  ... && ONLY=ft_bench DEADLINE=260 bash bench/gpu_rest.sh
 set -u
-R=/tmp/rest PACK=rest
+R=${BENCH_TMP:-/tmp}/rest PACK=rest
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 # the model build with JAX's threefry GPU kernel against the default lowering, fresh processes,

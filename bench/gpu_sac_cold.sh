@@ -31,7 +31,7 @@
 # The table is printed last; full logs are in $OUT/sac_cold.tgz.
 set -u
 : "${OUT:?set OUT, the output dir of the device call}"
-R=/tmp/sac_cold PACK=sac_cold
+R=${BENCH_TMP:-/tmp}/sac_cold PACK=sac_cold
 source bench/gpu_lib.sh
 NAMES=${NAMES:-"shipped_1 parallel_1 noprefill_1 shipped_2 parallel_2 noprefill_2"}
 SECS=${SECS:-150}
@@ -62,12 +62,12 @@ launch() {  # launch NAME: a cold SAC launch, out in R/NAME, its own fresh cache
       "${PROBE_LOG[$add]}" | head -1))" | tee -a "$R/stages.txt"; return; fi
   local once=1 words; [[ "$name" == brax_twice* ]] && once=0
   read -ra words <<< "${XLA_FLAGS:-} $add"  # XLA reads a blank XLA_FLAGS as a file name: no blanks
-  local more=""; [[ "$name" == noprefill* ]] && more="--min-replay-size 0"
+  local sac_args=""; [[ "$name" == noprefill* ]] && sac_args="--min-replay-size 0"
   if (( ${#words[@]} )); then
-    XLA_FLAGS="${words[*]}" MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$more" \
+    XLA_FLAGS="${words[*]}" MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$sac_args" \
       stage_sac "$name" "$SECS" "$XLA_CACHE.$name"
   else
-    (unset XLA_FLAGS; MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$more" \
+    (unset XLA_FLAGS; MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$sac_args" \
       stage_sac "$name" "$SECS" "$XLA_CACHE.$name")
   fi
 }

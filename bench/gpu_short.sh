@@ -4,7 +4,7 @@
 # octo-base sampling latency. Stages run in order of worth under DEADLINE (bench/gpu_lib.sh).
 # Usage on the device:  source bench/device_env.sh && DEADLINE=280 bash bench/gpu_short.sh
 set -u
-R=/tmp/short PACK=short
+R=${BENCH_TMP:-/tmp}/short PACK=short
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 stage_env

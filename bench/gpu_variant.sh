@@ -16,7 +16,7 @@
 #   RENDER_READBACK  auto | sync | pbo (--render-readback). The 2026-12-21 DART run predates
 #                    auto (pbo on EGL) and read back with sync: its twin should pass sync.
 set -u
-R=/tmp/var_${VARIANT:-v} PACK=variant_${VARIANT:-v}
+R=${BENCH_TMP:-/tmp}/var_${VARIANT:-v} PACK=variant_${VARIANT:-v}
 source bench/gpu_lib.sh
 TEACHER=mjx_octo/pretrained/teacher_sac
 stage demos 120 python3 -m train.collect_demos --preset demos_default --teacher $TEACHER \
