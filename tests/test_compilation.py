@@ -73,8 +73,9 @@ def test_second_launch_hits_the_persistent_cache(tmp_path):
   assert run() == ["1", "1"]  # warm: the same program, read back
 
 
-SWITCH = textwrap.dedent("""
-    import sys, jax, jax.numpy as jnp
+# A fresh process that can compile one small program of n steps, long enough to be cached.
+CACHE_PROBE = textwrap.dedent("""
+    import os, sys, jax, jax.numpy as jnp
     from pathlib import Path
     from mjx_octo.compilation import enable_compile_cache
     def unrolled(x, n):
@@ -82,6 +83,9 @@ SWITCH = textwrap.dedent("""
         x = jnp.tanh(x * 1.01 + i)
       return x
     x = jnp.ones((64,))
+""")
+
+SWITCH = CACHE_PROBE + textwrap.dedent("""
     for d, n in ((sys.argv[1], 200), (sys.argv[2], 201)):
       enable_compile_cache(d)
       jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -100,15 +104,7 @@ def test_a_second_cache_dir_in_one_process_takes_effect(tmp_path):
   assert out == ["1", "1"]
 
 
-OFF = textwrap.dedent("""
-    import os, sys, jax, jax.numpy as jnp
-    from pathlib import Path
-    from mjx_octo.compilation import enable_compile_cache
-    def unrolled(x, n):
-      for i in range(n):
-        x = jnp.tanh(x * 1.01 + i)
-      return x
-    x = jnp.ones((64,))
+OFF = CACHE_PROBE + textwrap.dedent("""
     os.chdir(sys.argv[2])
     for word, n in ((sys.argv[1], 200), ("none", 201), ("OFF", 202), (None, 203)):
       got = enable_compile_cache(word)
