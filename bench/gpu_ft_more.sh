@@ -39,4 +39,4 @@ done_evals=$(for d in ${BENCH_TMP:-/tmp}/ft/eval_teacher $R/eval_octo_1024 $R/ev
 [ -n "$done_evals" ] && python3 -m train.eval --tables-from $done_evals > $R/table.md 2>&1
 pack
 echo; echo "[gpu_ft_more] stages:"; cat $R/stages.txt
-cat $R/table.md 2>/dev/null
+cat $R/table.md 2>/dev/null || echo "[gpu_ft_more] no eval finished, so no table"

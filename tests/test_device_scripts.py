@@ -105,7 +105,7 @@ def device(tmp_path):
   answer = {"lines": {"default": _sac_lines(1.0), "noprefill_1": _sac_lines(0.5)},
             "summary": {"train_compile": {"programs_by_function": {"jit(generate_eval_unroll)": 1}}}}
 
-  def run(script: str, check: bool = True, **env: str) -> tuple[str, list[dict]]:
+  def run(script: str, **env: str) -> tuple[str, list[dict]]:
     log.unlink(missing_ok=True)
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)
@@ -116,7 +116,7 @@ def device(tmp_path):
     full.update(env)
     proc = subprocess.run(["bash", script], cwd=REPO, env=full, capture_output=True,
                           text=True, timeout=120)
-    assert proc.returncode == 0 or not check, proc.stdout + proc.stderr
+    assert proc.returncode == 0, proc.stdout + proc.stderr
     calls = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     return proc.stdout, calls
 
@@ -272,7 +272,7 @@ def test_every_launch_in_the_device_scripts_parses(device, tmp_path, monkeypatch
   for script, settings in SCRIPT_SETTINGS.items():
     if script == "bench/gpu_ft_more.sh":  # its input, a finetune gpu_ft.sh left on the machine
       (tmp_path / "tmp" / "ft" / "ft" / "checkpoints").mkdir(parents=True, exist_ok=True)
-    _, calls = device(script, check=False, **settings)  # a script's rc may say no table came
+    _, calls = device(script, **settings)
     launches = [c["argv"] for c in calls if c["kind"] != "probe"]
     assert launches, f"{script} launched nothing"
     for argv in launches:
