@@ -31,7 +31,8 @@ What is timed (every variant is independent: a failure, OOM included, is reporte
 ``--time-budget-s`` (default 190 s from start) skips variants that would start later. Order: the
 headline variants (bf16 / cudnn: latency, throughput, train at each batch) of every preset, then
 the comparisons (loss check, fp32 and einsum, remat) preset by preset; a cudnn variant that fails
-(not OOM) moves its einsum twin to the front. The device kind, the JAX version and a markdown
+(not OOM) moves its einsum twin to the front. ``--rows`` runs only the variants it names, in
+its order (``train:256:bf16:xla:remat``: kind, batch, dtype, attention, remat). The device kind, the JAX version and a markdown
 table are printed last; ``--out`` writes every number as JSON.
 
 ``--quick`` is a CPU smoke of the harness (fp32 einsum; cudnn is tried and reported as failing):
@@ -99,8 +100,39 @@ class Variant:
     return f"{name} b{self.batch} {self.dtype}/{self.impl}{' remat' if self.remat else ''}"
 
 
+ROW_KINDS = ("sample_latency", "sample_throughput", "train")
+IMPLS = ("einsum", "xla", "cudnn")
+
+
+def parse_rows(text: str) -> list[Variant]:
+  """``--rows`` specs, ``kind:batch[:dtype[:impl[:remat]]]`` (e.g. ``train:256:bf16:xla``): one
+  side-by-side question in one short call, instead of the whole plan's order."""
+  rows = []
+  for spec in (s.strip() for s in text.split(",") if s.strip()):
+    parts = spec.split(":")
+    if not 2 <= len(parts) <= 5 or parts[0] not in ROW_KINDS:
+      raise ValueError(f"{spec!r}: want kind:batch[:dtype[:impl[:remat]]], kind one of "
+                       f"{', '.join(ROW_KINDS)}")
+    dtype = parts[2] if len(parts) > 2 else "bf16"
+    impl = parts[3] if len(parts) > 3 else "cudnn"
+    if not parts[1].isdigit() or int(parts[1]) < 1:
+      raise ValueError(f"{spec!r}: batch {parts[1]!r} is not a positive integer")
+    if dtype not in DTYPES:
+      raise ValueError(f"{spec!r}: dtype {dtype!r} is not one of {', '.join(DTYPES)}")
+    if impl not in IMPLS:
+      raise ValueError(f"{spec!r}: attention {impl!r} is not one of {', '.join(IMPLS)}")
+    if len(parts) == 5 and parts[4] != "remat":
+      raise ValueError(f"{spec!r}: the fifth field can only be 'remat'")
+    rows.append(Variant(parts[0], int(parts[1]), dtype, impl, remat=len(parts) == 5))
+  if not rows:
+    raise ValueError("no rows given")
+  return rows
+
+
 def plan(args: argparse.Namespace) -> list[Variant]:
-  """The variants per preset, priority 1 first."""
+  """The variants per preset, priority 1 first (``--rows``: just those, in their order)."""
+  if args.rows:
+    return parse_rows(args.rows)
   lb, tb, trains = args.latency_batch, args.throughput_batch, args.train_batches
   if args.quick:
     return [Variant("sample_latency", lb, "fp32", "einsum"),
@@ -675,7 +707,15 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
                       "into DIR/<label>, and report the device's busy fraction and top kernels")
   p.add_argument("--profile-steps", type=int, default=3)
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--rows", default=None,
+                 help="only these variants, comma-separated kind:batch[:dtype[:impl[:remat]]], "
+                      "e.g. train:256:bf16:cudnn,train:256:bf16:xla:remat (default: the plan)")
   args = p.parse_args(argv)
+  if args.rows is not None:
+    try:
+      parse_rows(args.rows)
+    except ValueError as e:
+      p.error(f"--rows: {e}")
   defaults = dict(presets="octo_base", latency_batch=1, throughput_batch=256,
                   train_batches="16,256", latency_iters=50, host_input_iters=20,
                   throughput_iters=10, train_iters=10, warmup=3, time_budget_s=190.0,

@@ -12,7 +12,8 @@
 # read-backs and SAC, but its finetune steps/s (130 s, nothing printed after octo-small started)
 # and batch-16 step (100 s, out after its profile) ran out of time. So the finetune steps/s run
 # first, with more time, then both train steps (256 and 16) in one stage; the stages it
-# measured follow as repeats.
+# measured follow as repeats. octo_attn (2026-12-22, unmeasured) asks which attention gives
+# the b256 step the most MFU.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 # A short lease, one stage only:  ... && ONLY=ft_bench DEADLINE=260 bash bench/gpu_rest.sh
 set -u
@@ -29,6 +30,12 @@ stage_ft_bench 240 octo_base
 # both train steps, batch 256 (issue 4's MFU) then 16, each with its profile
 stage octo_b256 220 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
   --time-budget-s 190 --profile-dir /tmp/octo_profile --out $R/bench_octo_b256.json
+# issue 4's question at batch 256 alone: which attention gives octo-base's train step the most
+# MFU (cuDNN flash attention's backward took ~20% of the cudnn step for ~12% of its FLOPs);
+# XLA's and einsum attention hold the N^2 scores, so they may need remat to fit
+stage octo_attn 240 python3 bench/bench_octo.py --presets octo_base --time-budget-s 200 \
+  --rows train:256:bf16:xla,train:256:bf16:xla:remat,train:256:bf16:cudnn:remat,train:256:bf16:einsum:remat \
+  --out "$R/bench_octo_attn.json"
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
@@ -43,5 +50,5 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in init ft_bench octo_b256 render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
+for f in init ft_bench octo_b256 octo_attn render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
   2>/dev/null | cut -c1-220; done

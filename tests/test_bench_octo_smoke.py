@@ -67,3 +67,24 @@ def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
   # the markdown table comes last
   assert printed[-1].startswith("| loss check")
   assert any(line.startswith("| measurement | octo_tiny |") for line in printed[-6:])
+
+
+def test_rows_pick_the_variants_in_their_order() -> None:
+  bench = load_bench("bench_octo")
+  args = bench.parse_args(["--rows", "train:256:bf16:xla:remat, train:256,sample_latency:1:fp32:einsum"])
+  assert [(v.kind, v.batch, v.dtype, v.impl, v.remat) for v in bench.plan(args)] == [
+      ("train", 256, "bf16", "xla", True), ("train", 256, "bf16", "cudnn", False),
+      ("sample_latency", 1, "fp32", "einsum", False)]
+  assert len(bench.plan(bench.parse_args([]))) > 3  # without --rows, the whole plan
+
+
+@pytest.mark.parametrize("rows, said", [
+    ("train:abc", "batch 'abc'"), ("train:256:fp16", "dtype 'fp16'"),
+    ("train:256:bf16:flash", "attention 'flash'"), ("loss_check:16", "kind one of"),
+    ("train:256:bf16:xla:fast", "only be 'remat'"), (",", "no rows")])
+def test_bad_rows_name_the_flag(rows: str, said: str, capsys: pytest.CaptureFixture) -> None:
+  bench = load_bench("bench_octo")
+  with pytest.raises(SystemExit):
+    bench.parse_args(["--rows", rows])
+  err = capsys.readouterr().err
+  assert "--rows" in err and said in err, err
