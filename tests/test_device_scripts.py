@@ -4,7 +4,9 @@ that records what each launch was given, so the shell's own logic is tested on t
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import importlib
 import io
 import json
 import os
@@ -14,6 +16,8 @@ import sys
 from pathlib import Path
 
 import pytest
+import tyro
+from bench_scripts import load_bench
 
 from mjx_octo.compilation import CompileTimes
 from mjx_octo.config import find_preset
@@ -227,13 +231,6 @@ SCRIPT_SETTINGS = {
 
 def _parse_only(argv: list[str], monkeypatch) -> None:
   """Parse one recorded launch with its entry point's own CLI, stopping right after."""
-  import argparse
-  import importlib
-
-  import tyro
-
-  from tests.bench_scripts import load_bench
-
   if argv[0] == "-m":
     module, rest = importlib.import_module(argv[1]), argv[2:]
   else:
