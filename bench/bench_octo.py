@@ -30,9 +30,11 @@ What is timed (every variant is independent: a failure, OOM included, is reporte
 
 ``--time-budget-s`` (default 190 s from start) skips variants that would start later. Order: the
 headline variants (bf16 / cudnn: latency, throughput, train at each batch) of every preset, then
-the comparisons (loss check, fp32 and einsum, remat) preset by preset; a cudnn variant that fails
-(not OOM) moves its einsum twin to the front. ``--rows`` runs only the variants it names, in
-its order (``train:256:bf16:xla:remat``: kind, batch, dtype, attention, remat). The device kind, the JAX version and a markdown
+the comparisons (loss check, fp32 and einsum, remat) preset by preset; a cudnn or xla variant
+that fails (not OOM) moves its einsum twin to the front. ``--rows`` runs only the variants it
+names, in its order but for that move (``train:256:bf16:xla:remat``: kind, batch, dtype,
+attention, remat). ``--out`` is rewritten after every row, so a run cut off keeps what it
+measured (``meta.complete`` false). The device kind, the JAX version and a markdown
 table are printed last; ``--out`` writes every number as JSON.
 
 ``--quick`` is a CPU smoke of the harness (fp32 einsum; cudnn is tried and reported as failing):
@@ -63,6 +65,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
+from mjx_octo.config import write_json  # noqa: E402
 
 ANCHOR_4090_MS = 77.0  # official octo-base sampling latency on an RTX 4090 (issue 4's anchor)
 GOAL_H100_MS = 10.0
@@ -121,8 +124,8 @@ def parse_rows(text: str) -> list[Variant]:
       raise ValueError(f"{spec!r}: dtype {dtype!r} is not one of {', '.join(DTYPES)}")
     if impl not in IMPLS:
       raise ValueError(f"{spec!r}: attention {impl!r} is not one of {', '.join(IMPLS)}")
-    if len(parts) == 5 and parts[4] != "remat":
-      raise ValueError(f"{spec!r}: the fifth field can only be 'remat'")
+    if len(parts) == 5 and (parts[4] != "remat" or parts[0] != "train"):
+      raise ValueError(f"{spec!r}: the fifth field can only be 'remat', on a train row")
     rows.append(Variant(parts[0], int(parts[1]), dtype, impl, remat=len(parts) == 5))
   if not rows:
     raise ValueError("no rows given")
@@ -708,8 +711,10 @@ def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
   p.add_argument("--profile-steps", type=int, default=3)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--rows", default=None,
-                 help="only these variants, comma-separated kind:batch[:dtype[:impl[:remat]]], "
-                      "e.g. train:256:bf16:cudnn,train:256:bf16:xla:remat (default: the plan)")
+                 help="only these variants, comma-separated kind:batch[:dtype[:impl[:remat]]]: "
+                      "kind sample_latency|sample_throughput|train, dtype bf16|fp32 (default "
+                      "bf16), impl cudnn|xla|einsum (default cudnn), e.g. "
+                      "train:256:bf16:cudnn,train:256:bf16:xla:remat (default: the plan)")
   args = p.parse_args(argv)
   if args.rows is not None:
     try:
@@ -804,6 +809,9 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
     gc.collect()
     row["wall_s"] = time.perf_counter() - t0
     rows.append(row)
+    if args.out:  # each row as it lands: a stage cut off mid-run keeps the rows before it
+      write_json(args.out, {"meta": {**meta, "complete": False}, "presets": preset_info,
+                            "rows": rows})
     if row["status"] == "ok":
       log(f"{preset} {v.label}: {detail(row)} [{row['wall_s']:.1f} s]")
     else:
@@ -815,10 +823,9 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
         work = twins + [w for w in work if w not in twins]
 
   table = markdown_table(rows, args.presets, order)
-  meta["total_s"] = time.perf_counter() - t_start
+  meta.update(total_s=time.perf_counter() - t_start, complete=True)
   result = {"meta": meta, "presets": preset_info, "rows": rows, "table": table}
   if args.out:
-    from mjx_octo.config import write_json
     write_json(args.out, result)
   print("", flush=True)
   failures: dict[tuple, list[str]] = {}

@@ -29,13 +29,16 @@ stage_ft_bench 240 octo_base
 # profiles (large) stay outside R; their busy fraction and top kernels land in the JSON
 # both train steps, batch 256 (issue 4's MFU) then 16, each with its profile
 stage octo_b256 220 python3 bench/bench_octo.py --presets octo_base --train-batches 256,16 \
-  --time-budget-s 190 --profile-dir /tmp/octo_profile --out $R/bench_octo_b256.json
+  --time-budget-s 190 --profile-dir "${BENCH_TMP:-/tmp}/octo_profile" --out $R/bench_octo_b256.json
 # issue 4's question at batch 256 alone: which attention gives octo-base's train step the most
-# MFU (cuDNN flash attention's backward took ~20% of the cudnn step for ~12% of its FLOPs);
-# XLA's and einsum attention hold the N^2 scores, so they may need remat to fit
-stage octo_attn 240 python3 bench/bench_octo.py --presets octo_base --time-budget-s 200 \
-  --rows train:256:bf16:xla,train:256:bf16:xla:remat,train:256:bf16:cudnn:remat,train:256:bf16:einsum:remat \
-  --out "$R/bench_octo_attn.json"
+# MFU (cuDNN flash attention's backward took ~20% of the cudnn step for ~12% of its FLOPs).
+# cuDNN first, as the same card's baseline; XLA's and einsum attention hold the N^2 scores, so
+# they run with remat, and XLA's without it (the likeliest OOM) last. A b256 row took ~53 s
+# (42 s of it compiling, H200); the JSON is rewritten after each row. Alone:
+#   ONLY=octo_attn DEADLINE=360 bash bench/gpu_rest.sh
+stage octo_attn 330 python3 bench/bench_octo.py --presets octo_base --time-budget-s 260 \
+  --rows train:256:bf16:cudnn,train:256:bf16:cudnn:remat,train:256:bf16:xla:remat,\
+train:256:bf16:einsum:remat,train:256:bf16:xla --out "$R/bench_octo_attn.json"
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json

@@ -21,9 +21,10 @@ deps = tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]
 print(" ".join(d for d in deps if not re.match(r"(jax|jaxlib|numpy)\b", d)))
 PY
 )
+test_pins=$("$PY" -c 'import tomllib; print(" ".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]["test"]))')
 $V/bin/python -m pip install -q --upgrade pip
 # shellcheck disable=SC2086
-$V/bin/python -m pip install -q "jax==0.11.2" "jaxlib==0.11.2" "numpy==2.5.2" $pins "pytest==9.2.0"
+$V/bin/python -m pip install -q "jax==0.11.2" "jaxlib==0.11.2" "numpy==2.5.2" $pins $test_pins
 $V/bin/python -m pip install -q --no-deps -e .
 $V/bin/python -c 'import jax, flax, mujoco, brax; print("[check_jax011] jax", jax.__version__, "flax", flax.__version__, "mujoco", mujoco.__version__, "brax", brax.__version__)'
 $V/bin/python -m pytest -q tests "$@"

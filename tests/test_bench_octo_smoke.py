@@ -71,7 +71,8 @@ def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
 
 def test_rows_pick_the_variants_in_their_order() -> None:
   bench = load_bench("bench_octo")
-  args = bench.parse_args(["--rows", "train:256:bf16:xla:remat, train:256,sample_latency:1:fp32:einsum"])
+  args = bench.parse_args(["--rows",
+                           "train:256:bf16:xla:remat, train:256,sample_latency:1:fp32:einsum"])
   assert [(v.kind, v.batch, v.dtype, v.impl, v.remat) for v in bench.plan(args)] == [
       ("train", 256, "bf16", "xla", True), ("train", 256, "bf16", "cudnn", False),
       ("sample_latency", 1, "fp32", "einsum", False)]
@@ -81,7 +82,9 @@ def test_rows_pick_the_variants_in_their_order() -> None:
 @pytest.mark.parametrize("rows, said", [
     ("train:abc", "batch 'abc'"), ("train:256:fp16", "dtype 'fp16'"),
     ("train:256:bf16:flash", "attention 'flash'"), ("loss_check:16", "kind one of"),
-    ("train:256:bf16:xla:fast", "only be 'remat'"), (",", "no rows")])
+    ("train:256:bf16:xla:fast", "only be 'remat'"),
+    ("sample_latency:1:bf16:xla:remat", "train row"),
+    (",", "no rows")])
 def test_bad_rows_name_the_flag(rows: str, said: str, capsys: pytest.CaptureFixture) -> None:
   bench = load_bench("bench_octo")
   with pytest.raises(SystemExit):

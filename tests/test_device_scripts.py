@@ -41,9 +41,17 @@ def record(kind):
 if argv[:1] == ["-m"] and argv[1].startswith("train.") or argv[0].startswith("bench/"):
   kind = argv[1] if argv[0] == "-m" else argv[0]
   record(kind)
+  out = argv[argv.index("--out") + 1] if "--out" in argv else None
+  made = {{"train.collect_demos": ["meta.json"], "train.eval": ["summary.json"],
+          "train.octo_ft": ["export/config.json", "checkpoints/"]}}.get(kind, [])
+  for rel in made if out else []:  # what the scripts' later stages test for
+    path = os.path.join(out, rel)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    if not rel.endswith("/"):
+      with open(path, "w") as f:
+        f.write("{{}}")
   answer = json.loads(os.environ.get("FAKE_SAC_ANSWER", "{{}}"))
   if kind == "train.sac_brax" and answer:
-    out = argv[argv.index("--out") + 1]
     name = os.path.basename(out)
     print("\\n".join(answer["lines"].get(name, answer["lines"]["default"])))
     os.makedirs(out, exist_ok=True)
@@ -70,7 +78,7 @@ def _shellcheck() -> str | None:
 def test_every_shell_script_passes_shellcheck():
   shellcheck = _shellcheck()
   assert shellcheck, "no shellcheck: install the test extras (pip install -e '.[test]')"
-  assert "bench/gpu_sac_cold.sh" in SHELL_SCRIPTS and ".ci/run" in SHELL_SCRIPTS
+  assert (REPO / ".ci" / "run").is_file() and "bench/gpu_sac_cold.sh" in SHELL_SCRIPTS
   run = subprocess.run([shellcheck, "-x", "-s", "bash", "-S", "warning", *SHELL_SCRIPTS],
                        cwd=REPO, capture_output=True, text=True)
   assert run.returncode == 0, run.stdout + run.stderr
@@ -97,6 +105,12 @@ class _NullWriter:
     pass
 
 
+# The shell's variables a script run keeps; the scripts' own settings (ONLY, NAMES, FT, ...)
+# come only from each test.
+PASSED_ENV = ("PATH", "HOME", "USER", "LANG", "LC_ALL", "LC_CTYPE", "TMPDIR", "PYTHONPATH",
+              "VIRTUAL_ENV", "JAX_PLATFORMS", "MUJOCO_GL", "PYOPENGL_PLATFORM")
+
+
 @pytest.fixture
 def device(tmp_path):
   """Runs a bench/ script as on the device, with the stand-in python3 first on PATH."""
@@ -107,13 +121,14 @@ def device(tmp_path):
   fake.chmod(0o755)
   log = tmp_path / "calls.jsonl"
   answer = {"lines": {"default": _sac_lines(1.0), "noprefill_1": _sac_lines(0.5)},
-            "summary": {"train_compile": {"programs_by_function": {"jit(generate_eval_unroll)": 1}}}}
+            "summary": {"train_compile": {
+                "programs_by_function": {"jit(generate_eval_unroll)": 1}}}}
 
   def run(script: str, **env: str) -> tuple[str, list[dict]]:
     log.unlink(missing_ok=True)
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)
-    full = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ONLY", "NAMES")}
+    full = {k: v for k, v in os.environ.items() if k in PASSED_ENV}  # no settings of the shell's
     full.update(PATH=f"{bin_dir}{os.pathsep}{os.environ['PATH']}", OUT=str(out),
                 BENCH_TMP=str(tmp_path / "tmp"), FAKE_PY_LOG=str(log), DEADLINE="600",
                 FAKE_SAC_ANSWER=json.dumps(answer))
@@ -230,53 +245,67 @@ SCRIPT_SETTINGS = {
 
 
 def _parse_only(argv: list[str], monkeypatch) -> None:
-  """Parse one recorded launch with its entry point's own CLI, stopping right after."""
-  if argv[0] == "-m":
-    module, rest = importlib.import_module(argv[1]), argv[2:]
-  else:
-    module, rest = load_bench(Path(argv[0]).stem), argv[1:]
-  real_tyro, real_argparse = tyro.cli, argparse.ArgumentParser.parse_args
-  in_tyro = []
+  """Parse one recorded launch with its entry point's own CLI, stopping right after.
 
-  def tyro_then_stop(*args, **kwargs):
-    in_tyro.append(True)
-    real_tyro(*args, **kwargs)
-    raise _Parsed
-
-  def argparse_then_stop(self, *args, **kwargs):
-    parsed = real_argparse(self, *args, **kwargs)
-    if in_tyro:
-      return parsed
-    raise _Parsed
-
-  monkeypatch.setattr(tyro, "cli", tyro_then_stop)
-  monkeypatch.setattr(argparse.ArgumentParser, "parse_args", argparse_then_stop)
-  monkeypatch.setattr(sys, "argv", [argv[1] if argv[0] == "-m" else argv[0], *rest])
+  A bench script with a ``parse_args(argv)`` (its checks after argparse's included) is called
+  through it; otherwise ``main()`` runs until tyro or argparse has parsed."""
+  environ, path = dict(os.environ), list(sys.path)  # a bench module may set either on import
   try:
-    module.main()
-  except _Parsed:
-    return
+    if argv[0] == "-m":
+      module, rest = importlib.import_module(argv[1]), argv[2:]
+    else:
+      module, rest = load_bench(Path(argv[0]).stem), argv[1:]
+    if hasattr(module, "parse_args"):
+      module.parse_args(rest)
+      return
+    real_tyro, real_argparse = tyro.cli, argparse.ArgumentParser.parse_args
+    in_tyro = []
+
+    def tyro_then_stop(*args, **kwargs):
+      in_tyro.append(True)
+      real_tyro(*args, **kwargs)
+      raise _Parsed
+
+    def argparse_then_stop(self, *args, **kwargs):
+      parsed = real_argparse(self, *args, **kwargs)
+      if in_tyro:
+        return parsed
+      raise _Parsed
+
+    monkeypatch.setattr(tyro, "cli", tyro_then_stop)
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", argparse_then_stop)
+    monkeypatch.setattr(sys, "argv", [argv[1] if argv[0] == "-m" else argv[0], *rest])
+    try:
+      module.main()
+    except _Parsed:
+      return
+    raise AssertionError(f"{argv}: main() returned without parsing its flags")
   finally:
     monkeypatch.undo()
-  raise AssertionError(f"{argv}: main() returned without parsing its flags")
+    os.environ.clear()
+    os.environ.update(environ)
+    sys.path[:] = path
 
 
 def test_every_launch_in_the_device_scripts_parses(device, tmp_path, monkeypatch, capsys):
   assert sorted(SCRIPT_SETTINGS) == sorted(p.relative_to(REPO).as_posix()
                                           for p in REPO.glob("bench/gpu_*.sh")
                                           if p.name != "gpu_lib.sh")  # sourced, not run
-  bad = []
+  bad, seen_full = [], set()
   for script, settings in SCRIPT_SETTINGS.items():
-    if script == "bench/gpu_ft_more.sh":  # its input, a finetune gpu_ft.sh left on the machine
-      (tmp_path / "tmp" / "ft" / "ft" / "checkpoints").mkdir(parents=True, exist_ok=True)
-    _, calls = device(script, **settings)
+    _, calls = device(script, **settings)  # gpu_ft_more.sh reads gpu_ft.sh's run, made before
     launches = [c["argv"] for c in calls if c["kind"] != "probe"]
     assert launches, f"{script} launched nothing"
+    seen_full.update(" ".join(a) for a in launches)
     for argv in launches:
       try:
         _parse_only(argv, monkeypatch)
       except SystemExit as e:  # tyro and argparse exit on an unknown or malformed flag
-        said = " / ".join(ln.strip(" │╭╮╰╯─") for ln in capsys.readouterr().err.splitlines()
-                          if ln.strip(" │╭╮╰╯─"))
-        bad.append(f"{script}: {' '.join(argv)}\n  exit {e.code}: {said[:700]}")
+        lines = (ln.strip(" │╭╮╰╯─") for ln in capsys.readouterr().err.splitlines())
+        said = " / ".join(ln for ln in lines if ln)
+        said = said if len(said) < 700 else f"{said[:300]} ... {said[-400:]}"  # argparse: last
+        bad.append(f"{script}: {' '.join(argv)}\n  exit {e.code}: {said}")
   assert not bad, "\n".join(bad)
+  # the branches that need an earlier stage's files ran too
+  for branch in ("-m train.eval --tables-from", "--val-dataset", "octo-zero-shot --checkpoint"):
+    assert any(branch in a for a in seen_full), branch
