@@ -19,7 +19,7 @@ def records(policy, successes, seeds=(0, 1), shift=0.0):
       out.append(ep_io.EpisodeRecord(
           policy=policy, seed=seed, episode=ep, success=ok, steps=5 if ok else 200,
           start_distance=0.1 + 0.1 * ep, final_distance=0.03 if ok else 0.3, min_distance=0.03,
-          target=(0.3 + 0.01 * ep + shift, 0.01 * seed, 0.5), init_qpos=(0.1 * seed,) * 7))
+          target=(0.3 + 0.01 * ep + shift, 0.01 * seed, 0.45 + 0.1 * (ep % 2)), init_qpos=(0.1 * seed,) * 7))
   return out
 
 
@@ -49,6 +49,11 @@ def test_counts_per_seed_and_distance_bin(tmp_path, capsys):
   edge = {r["group"]: r["episodes"] for r in compare.main(
       [a, b, "--distance-bins", "0.3", "0.3"])["rows"]}
   assert (edge["start < 0.3 m"], edge["start >= 0.3 m"]) == (4, 4)
+  # target heights 0.45 (episodes 0, 2) and 0.55 (1, 3) per seed
+  high = {r["group"]: r for r in compare.main([a, b, "--height-bins", "0.5"])["rows"]}
+  low, up = high["target z < 0.5 m"], high["target z >= 0.5 m"]
+  assert (low["both"], low["only_a"], low["only_b"], low["neither"]) == (2, 1, 1, 0)
+  assert (up["both"], up["only_a"], up["only_b"], up["neither"]) == (0, 2, 0, 2)
   assert doc["a"]["name"] == "wrist" and doc["b"]["name"] == "overhead"
   assert "not told apart" in doc["verdict"] and "both hold" not in doc["verdict"]
   assert doc["episodes_compared"] == doc["episodes_a"] == doc["episodes_b"] == 8
@@ -108,3 +113,5 @@ def test_refuses_unmatched_or_different_episodes(tmp_path):
   for bad in ("0", "nan"):
     with pytest.raises(SystemExit, match="--distance-bins must be > 0"):
       compare.main([a, a, "--distance-bins", bad])
+    with pytest.raises(SystemExit, match="--height-bins must be > 0"):
+      compare.main([a, a, "--height-bins", bad])

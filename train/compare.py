@@ -5,7 +5,8 @@ every policy the same targets and start states, each episode is a matched pair: 
 where both, only A, only B or neither succeeded, and the exact McNemar test on the discordant
 pairs says whether the gap is more than episode-to-episode luck. That is far more sensitive than
 comparing two Wilson intervals. ``--distance-bins 0.2`` splits the counts by start distance
-(metres), to show where one policy gains. See docs/EVAL.md.
+and ``--height-bins 0.7`` by the target's height (metres), to show where one policy gains.
+See docs/EVAL.md.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class CompareConfig:
   evals: tyro.conf.Positional[tuple[str, ...]] = ()  # two eval dirs (or episodes.csv files): A B
   names: tuple[str, ...] = ()  # labels for A and B; default: each file's policy name
   distance_bins: tuple[float, ...] = ()  # start-distance edges (m) for per-bin rows, e.g. 0.2
+  height_bins: tuple[float, ...] = ()  # target-height (z) edges (m) for per-bin rows, e.g. 0.7
   # compare on the episodes both hold (seeds 0-2 of a 0-3 sweep); off: any unmatched one is an error
   common_only: bool = False
   out: str | None = None  # write compare.json and compare.md here; None: print only
@@ -101,16 +103,18 @@ def pair(a: dict[str, np.ndarray], b: dict[str, np.ndarray], where_a: Path,
   return ia, ib
 
 
-def bin_labels(start: np.ndarray, edges: Sequence[float]) -> list[tuple[str, np.ndarray]]:
+def bin_labels(values: np.ndarray, edges: Sequence[float],
+               what: str = "start") -> list[tuple[str, np.ndarray]]:
+  """Half-open bins of ``values`` between sorted, deduplicated ``edges``, labelled by ``what``."""
   edges = sorted({float(e) for e in edges})
   if not edges:
     return []
   bounds = [-np.inf, *edges, np.inf]
   out = []
   for lo, hi in zip(bounds[:-1], bounds[1:]):
-    label = (f"start < {hi:g} m" if lo == -np.inf else f"start >= {lo:g} m" if hi == np.inf
-             else f"{lo:g} <= start < {hi:g} m")
-    out.append((label, (start >= lo) & (start < hi)))
+    label = (f"{what} < {hi:g} m" if lo == -np.inf else f"{what} >= {lo:g} m" if hi == np.inf
+             else f"{lo:g} <= {what} < {hi:g} m")
+    out.append((label, (values >= lo) & (values < hi)))
   return out
 
 
@@ -130,8 +134,9 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     raise SystemExit(f"train.compare: give two evals, A and B (got {len(cfg.evals)})")
   if cfg.names and len(cfg.names) != 2:
     raise SystemExit(f"train.compare: --names takes two labels (got {len(cfg.names)})")
-  if not all(math.isfinite(e) and e > 0 for e in cfg.distance_bins):
-    raise SystemExit(f"train.compare: --distance-bins must be > 0 m (got {cfg.distance_bins})")
+  for flag, edges in (("--distance-bins", cfg.distance_bins), ("--height-bins", cfg.height_bins)):
+    if not all(math.isfinite(e) and e > 0 for e in edges):
+      raise SystemExit(f"train.compare: {flag} must be > 0 m (got {edges})")
   (pa, a, name_a), (pb, b, name_b) = load(cfg.evals[0]), load(cfg.evals[1])
   name_a, name_b = cfg.names or (name_a, name_b)
   ia, ib = pair(a, b, pa, pb, cfg.common_only)
@@ -144,6 +149,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
   groups += [(f"seed {s}", seeds == s) for s in sorted(set(seeds.tolist()))] if len(
       set(seeds.tolist())) > 1 else []
   groups += bin_labels(start, cfg.distance_bins)
+  groups += bin_labels(a["target"][ia, 2], cfg.height_bins, "target z")
   rows = [(label, paired_counts(sa[m], sb[m])) for label, m in groups]
   header = ["episodes", "n", f"A: {name_a}", f"B: {name_b}", "both", "only A", "only B",
             "neither", "McNemar p"]
@@ -158,6 +164,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
   doc = {"a": {"name": name_a, "episodes": str(pa)}, "b": {"name": name_b, "episodes": str(pb)},
          "rows": [{"group": label, **c.to_dict()} for label, c in rows], "table": table,
          "verdict": verdict, "distance_bins": list(cfg.distance_bins),
+         "height_bins": list(cfg.height_bins),
          "common_only": cfg.common_only, "episodes_a": int(a["seed"].size),
          "episodes_b": int(b["seed"].size), "episodes_compared": int(ia.size)}
   if cfg.out:
@@ -174,7 +181,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
 
 
 def evals_first(argv: Sequence[str]) -> list[str]:
-  """tyro's variable-length flags (--names, --distance-bins) take every later token as a value,
+  """tyro's variable-length flags (--names, --distance-bins, --height-bins) take every later token as a value,
   so ``--names a b A B`` would leave no evals: move the arguments that are evals (a dir holding
   episodes.csv, or a .csv file) to the front, so flags may come before or after A and B."""
   values = {"--out": 1, "--names": 2}  # tokens after these flags are theirs, whatever they name
