@@ -182,8 +182,9 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
 
 def evals_first(argv: Sequence[str]) -> list[str]:
   """tyro's variable-length flags (--names, --distance-bins, --height-bins) take every later
-  token as a value, so ``--names a b A B`` would leave no evals: move the arguments that are evals (a dir holding
-  episodes.csv, or a .csv file) to the front, so flags may come before or after A and B."""
+  token as a value, so ``--names a b A B`` would leave no evals: move the arguments that are
+  evals (a dir holding episodes.csv, or a .csv file) to the front, so flags may come before or
+  after A and B."""
   values = {"--out": 1, "--names": 2}  # tokens after these flags are theirs, whatever they name
   evals, rest = [], []
   owed = 0
