@@ -44,9 +44,12 @@ def _on_first_device(tree: Any) -> Any:
 EVAL_ONCE_ENV = "MJX_OCTO_BRAX_EVAL_ONCE"  # "0" leaves brax's evaluator as it is (benchmarks)
 
 
+OFF_WORDS = ("0", "false", "no", "off")  # what a user types to turn an on-by-default thing off
+
+
 def env_switched_off(name: str) -> bool:
   """Whether the on-by-default switch $name is set to 0, false, no or off (any case)."""
-  return os.environ.get(name, "1").strip().lower() in {"0", "false", "no", "off"}
+  return os.environ.get(name, "1").strip().lower() in OFF_WORDS
 
 
 def evaluator_compiles_once() -> bool:

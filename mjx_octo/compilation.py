@@ -16,6 +16,8 @@ from typing import Any
 import jax
 import jax.monitoring
 
+from mjx_octo.compat import OFF_WORDS
+
 # JAX's own event names (jax._src.dispatch); backend compile is the XLA part, the
 # other two are tracing to a jaxpr and lowering it to StableHLO.
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -46,7 +48,7 @@ def threefry_gpu_kernel(enabled: bool = True) -> contextlib.AbstractContextManag
   return state(True)
 
 
-CACHE_OFF = ("none", "off", "false", "no", "0", "")  # --compile-cache values that mean no cache
+CACHE_OFF = ("none", "", *OFF_WORDS)  # --compile-cache values that mean no cache
 
 
 def enable_compile_cache(path: str | None) -> Path | None:
