@@ -43,6 +43,12 @@ flags_for() {  # the XLA_FLAGS a launch name adds
     parallel*) echo "--xla_gpu_force_compilation_parallelism=$(nproc)" ;;
   esac
 }
+eval_once_for() {  # MJX_OCTO_BRAX_EVAL_ONCE for a launch name: brax_twice* keeps brax's evaluator
+  if [[ "$1" == brax_twice* ]]; then echo 0; else echo 1; fi
+}
+sac_args_for() {  # the train.sac_brax flags a launch name adds
+  if [[ "$1" == noprefill* ]]; then echo "--min-replay-size 0"; fi
+}
 declare -A PROBED PROBE_LOG  # flag set -> 0 (accepted) or 1, and its probe's log: one probe each
 known() {  # known FLAGS NAME: does this XLA accept them? (the first launch to ask names the log)
   if [ -z "${PROBED[$1]:-}" ]; then
@@ -60,9 +66,8 @@ launch() {  # launch NAME: a cold SAC launch, out in R/NAME, its own fresh cache
   if [ -n "$add" ] && ! known "$add" "$name"; then
     echo "$name skipped: this XLA rejects $add ($(grep -o 'Unknown flag[^.]*' \
       "${PROBE_LOG[$add]}" | head -1))" | tee -a "$R/stages.txt"; return; fi
-  local once=1 words; [[ "$name" == brax_twice* ]] && once=0
+  local once sac_args words; once=$(eval_once_for "$name"); sac_args=$(sac_args_for "$name")
   read -ra words <<< "${XLA_FLAGS:-} $add"  # XLA reads a blank XLA_FLAGS as a file name: no blanks
-  local sac_args=""; [[ "$name" == noprefill* ]] && sac_args="--min-replay-size 0"
   if (( ${#words[@]} )); then
     XLA_FLAGS="${words[*]}" MJX_OCTO_BRAX_EVAL_ONCE=$once SAC_ARGS="$sac_args" \
       stage_sac "$name" "$SECS" "$XLA_CACHE.$name"
@@ -87,7 +92,7 @@ for f in $NAMES; do
   n=$(python3 -c "import json,sys; d=json.load(open(sys.argv[1])); \
 print(d['train_compile'].get('programs_by_function', {}).get('jit(generate_eval_unroll)', '?'))" \
     "$R/$f/train_summary.json" 2>/dev/null)
-  change=$(flags_for "$f"); [[ "$f" == brax_twice* ]] && change="MJX_OCTO_BRAX_EVAL_ONCE=0"
-  [[ "$f" == noprefill* ]] && change="--min-replay-size 0"
-  echo "| $f | ${change:-none} | ${first:-none} | ${comp:-?} | ${n:-?} |"
+  read -ra change <<< "$(flags_for "$f") $(sac_args_for "$f")"  # what the launch changes
+  [ "$(eval_once_for "$f")" = 0 ] && change+=("MJX_OCTO_BRAX_EVAL_ONCE=0")
+  echo "| $f | ${change[*]:-none} | ${first:-none} | ${comp:-?} | ${n:-?} |"
 done
