@@ -259,17 +259,13 @@ def _parse_only(argv: list[str], monkeypatch) -> None:
       module.parse_args(rest)
       return
     real_tyro, real_argparse = tyro.cli, argparse.ArgumentParser.parse_args
-    in_tyro = []
 
     def tyro_then_stop(*args, **kwargs):
-      in_tyro.append(True)
       real_tyro(*args, **kwargs)
       raise _Parsed
 
-    def argparse_then_stop(self, *args, **kwargs):
-      parsed = real_argparse(self, *args, **kwargs)
-      if in_tyro:
-        return parsed
+    def argparse_then_stop(self, *args, **kwargs):  # tyro parses with its own copy of argparse
+      real_argparse(self, *args, **kwargs)
       raise _Parsed
 
     monkeypatch.setattr(tyro, "cli", tyro_then_stop)
