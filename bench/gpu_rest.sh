@@ -12,8 +12,8 @@
 # read-backs and SAC, but its finetune steps/s (130 s, nothing printed after octo-small started)
 # and batch-16 step (100 s, out after its profile) ran out of time. So the finetune steps/s run
 # first, with more time, then both train steps (256 and 16) in one stage; the stages it
-# measured follow as repeats. octo_attn (2026-12-22, unmeasured) asks which attention gives
-# the b256 step the most MFU.
+# measured follow as repeats. octo_attn asks which attention gives
+# the b256 step the most MFU (H100, 2026-12-22: cuDNN without remat, 31.4%).
 # Usage on the device:  source bench/device_env.sh && DEADLINE=570 bash bench/gpu_rest.sh
 # A short lease, one stage only:  ... && ONLY=ft_bench DEADLINE=260 bash bench/gpu_rest.sh
 set -u
