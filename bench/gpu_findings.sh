@@ -1,8 +1,9 @@
 # One finding (docs/FINDINGS.md) at its preset's GPU scale, spread over as many device calls as
 # it needs: each call runs `python -m train.findings` under DEADLINE and stops it with SIGTERM
-# (mid-training octo_ft saves a checkpoint and exits cleanly; a demos, build or eval stage cut
-# short runs again); the next call on the still-warm machine runs the same command, which
-# reuses every finished stage and resumes the interrupted finetune.
+# (mid-training octo_ft saves a checkpoint and exits cleanly; a demos or build stage cut short
+# runs again, an eval keeps the seeds it finished: train.eval --resume); the next call on the
+# still-warm machine runs the same command, which reuses every finished stage and resumes the
+# interrupted finetune or eval.
 # A two-variant finding at 25K steps each is ~20 min of H200 time, 3 calls; at --ft-steps 12000 it
 # took 2 calls (987 s of findings time, 2026-12-22, docs/device_runs/2026-12-22_h200_findings_cameras).
 # One variant at 25K with a held-out set (finding_num_demos, H100, 2026-12-22) filled a DEADLINE=560

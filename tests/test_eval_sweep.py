@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import types
@@ -184,3 +185,60 @@ def test_training_curve(real_stack, tmp_path):
   assert (tmp_path / "curve" / "success_curve.png").stat().st_size > 0
   recs = ep_io.read_csv(tmp_path / "curve" / "episodes.csv")
   assert sorted({r.checkpoint_step for r in recs}) == [100, 200] and len(recs) == 8
+
+
+def test_resume_keeps_the_seeds_a_cut_run_finished(real_stack, tmp_path, monkeypatch, capsys):
+  """A sweep stopped after seed 0 (a device call's deadline) reruns only seed 1 with --resume."""
+  import mjx_octo.evaluation.closed_loop as cl
+  from train.eval import main
+  full = tmp_path / "full"
+  main(["--policy", "random", "--video-episodes", "0", "--out", str(full), *COMMON])
+  real, calls = cl.run_closed_loop, []
+
+  def run(policy, num_envs, seed, **kw):
+    calls.append(seed)
+    if seed == 1 and stop_at_seed_1:
+      raise KeyboardInterrupt  # what SIGTERM's kill leaves: seed 0 on disk, no summary
+    return real(policy, num_envs, seed, **kw)
+
+  monkeypatch.setattr(cl, "run_closed_loop", run)
+  cut = tmp_path / "cut"
+  args = ["--policy", "random", "--video-episodes", "0", "--out", str(cut), *COMMON]
+  stop_at_seed_1 = True
+  with pytest.raises(KeyboardInterrupt):
+    main(args)
+  assert (cut / "partial" / "seed_0.npz").exists() and not (cut / "summary.json").exists()
+
+  stop_at_seed_1, calls[:] = False, []
+  s = main([*args, "--resume", "--name", "renamed"])  # a label is no reason to rerun
+  assert calls == [1] and s["reused_seeds"] == [{"seed": 0, "checkpoint_step": None}]
+  assert "seed 0: reused" in capsys.readouterr().out
+  a, b = ep_io.read_csv(full / "episodes.csv"), ep_io.read_csv(cut / "episodes.csv")
+  assert {r.policy for r in b} == {"renamed"}
+  assert [dataclasses.replace(r, policy="") for r in a] == [
+      dataclasses.replace(r, policy="") for r in b]  # the same episodes, outcomes and distances
+  assert not (cut / "partial").exists()  # a finished sweep leaves no partial files
+
+  # another setting that reaches the policy: the saved seed is not reused
+  stop_at_seed_1 = True
+  with pytest.raises(KeyboardInterrupt):
+    main([*args, "--sampler", "official"])
+  stop_at_seed_1, calls[:] = False, []
+  main([*args, "--resume"])
+  assert calls == [0, 1]
+  assert "made with other settings or another checkpoint" in capsys.readouterr().out
+
+
+def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path):
+  from mjx_octo.evaluation import partial
+  ckpt = tmp_path / "ckpt"
+  (ckpt / "params").mkdir(parents=True)
+  (ckpt / "params" / "w.bin").write_bytes(b"1234")
+  cfg = {"policy": "octo", "checkpoint": str(ckpt), "seeds": "0,1", "max_steps": 200,
+         "name": "a", "progress": True, "out": "x"}
+  fp = partial.fingerprint(cfg)
+  assert partial.fingerprint({**cfg, "name": "b", "progress": False, "out": "y"}) == fp
+  assert partial.fingerprint({**cfg, "max_steps": 100}) != fp
+  assert partial.fingerprint({**cfg, "seeds": "1,2"}) != fp  # a loader is handed the first seed
+  (ckpt / "params" / "w.bin").write_bytes(b"123456")  # retrained into the same dir
+  assert partial.fingerprint(cfg) != fp

@@ -276,7 +276,8 @@ def test_cpu_smoke_end_to_end(tmp_path, tmp_path_factory, capsys):
     assert 0.0 <= p["ci_low"] <= p["rate"] <= p["ci_high"] <= 1.0
     assert r["eval"]["seeds"] == [0]
     assert (Path(r["ft"]["dir"]) / "export").is_dir()
-    assert (Path(r["eval"]["dir"]) / "summary.json").exists()
+    ev = json.loads((Path(r["eval"]["dir"]) / "summary.json").read_text())
+    assert ev["config"]["resume"] is True  # a call cut short mid-eval keeps its finished seeds
   # identical episodes for both variants: same targets and start states
   eps = [json.loads((Path(r["eval"]["dir"]) / "episodes.json").read_text())["episodes"]
          for r in saved["rows"]]

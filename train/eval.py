@@ -8,6 +8,7 @@ with per-seed and pooled success and Wilson 95% CIs, PNG plots, a video of a few
 ``--stochastic`` is an alias of ``--no-deterministic`` (the teacher samples its actions).
 ``--training-curve`` treats ``--checkpoint`` as a run dir and evaluates every checkpoint in it.
 ``--tables-from DIR ...`` prints one headline table from earlier eval outputs, without running.
+``--resume`` reruns only the seeds a cut-short run of the same settings did not finish.
 """
 
 from __future__ import annotations
@@ -53,6 +54,9 @@ class EvalConfig:
   policy_module: tuple[str, ...] = ()  # extra modules to import; they may register loaders
   tables_from: tuple[str, ...] = ()  # print a headline table from these eval dirs and exit
   progress: bool = True
+  # reuse the seeds that a cut-short run of the same settings and checkpoint finished
+  # (OUT/partial/, written as each seed ends; a finished sweep removes it)
+  resume: bool = False
   preset: str | None = None  # set by --preset (provenance only)
 
 
@@ -123,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 def run(cfg: EvalConfig) -> dict[str, Any]:
   """Evaluate, write every output into ``cfg.out``, print the tables; returns the summary."""
   from mjx_octo.evaluation import episodes as ep_io
-  from mjx_octo.evaluation import plots, tables, video
+  from mjx_octo.evaluation import partial, plots, tables, video
   from mjx_octo.evaluation.closed_loop import env_constants, run_seeds
   from mjx_octo.evaluation.policies import build_policy, list_checkpoints, policy_info
   from mjx_octo.evaluation.stats import pooled_stats
@@ -163,6 +167,19 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
                  sampler=cfg.sampler, num_samples=cfg.num_samples,
                  ensemble=cfg.ensemble_exp_weight if cfg.ensemble else None, seed=seeds[0])
+  fp = partial.fingerprint(to_dict(cfg))
+  reused: list[dict[str, Any]] = []
+
+  def reuse(step: int | None):
+    def load(seed: int):
+      r, why = partial.load(out, seed, step, fp)
+      if r is not None:
+        reused.append({"seed": seed, "checkpoint_step": step})
+      if r is not None or why != "none saved":
+        print(f"[eval] --resume, seed {seed}: {why}", flush=True)
+      return r
+    return load if cfg.resume else None
+
   renderer = None
   curve, records, results, policy = [], [], [], None
   try:
@@ -193,14 +210,17 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       print(f"[eval] {cfg.name or policy.name}{tag}: {len(seeds)} seed(s) x {cfg.num_envs} envs, "
             f"cap {cfg.max_steps} steps", flush=True)
       res = run_seeds(policy, seeds, cfg.num_envs, renderer=renderer if needs_images else None,
-                      max_steps=cfg.max_steps, progress=cfg.progress, checkpoint_step=c["step"])
+                      max_steps=cfg.max_steps, progress=cfg.progress, checkpoint_step=c["step"],
+                      reuse=reuse(c["step"]), on_result=lambda r: partial.save(out, r, fp))
       for r in res:
         if cfg.name:
           r.policy = cfg.name
         records += r.records()
         s = r.stats()
+        again = {"seed": r.seed, "checkpoint_step": c["step"]} in reused
         print(f"[eval]   seed {r.seed}: {s.fmt()}  mean steps "
-              f"{'—' if s.mean_steps is None else f'{s.mean_steps:.1f}'}  ({r.wall_s:.1f}s)", flush=True)
+              f"{'—' if s.mean_steps is None else f'{s.mean_steps:.1f}'}  ({r.wall_s:.1f}s"
+              f"{', reused' if again else ''})", flush=True)
       pooled = pooled_stats([(r.success, r.steps, r.final_distance) for r in res])
       curve.append({"step": c["step"], "checkpoint": c["checkpoint"], "loss": c.get("loss"),
                     "val_loss": c.get("val_loss"), "pooled": pooled.to_dict(), "per_seed": [r.summary() for r in res]})
@@ -245,6 +265,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
       "pooled": pooled.to_dict(), "curve": curve if cfg.training_curve else None,
       "files": files, "device": _device_desc(), "config": to_dict(cfg),
       "render": None if renderer is None else renderer.look,
+      "reused_seeds": reused,  # --resume: seeds taken from a cut-short run's partial/ files
       "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
       "wall_s": time.perf_counter() - t_start,
   }
@@ -257,6 +278,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   (out / "results.md").write_text("\n".join(md))
   files["results_md"] = "results.md"
   write_json(out / "summary.json", summary)
+  partial.clear(out)
   print(f"[eval] wrote {out}/: {', '.join(v for v in files.values() if isinstance(v, str))}, summary.json")
   print()
   print(seed_table)

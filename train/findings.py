@@ -505,7 +505,8 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
       print(f"[findings] {tag}: eval already done: {eval_dir}", flush=True)
     else:
       t0 = _banner(f"{tag}: eval on seeds {cfg.seeds} x {cfg.num_envs} envs")
-      eval_cli.main(st["eval_args"])
+      # --resume is operational, not a stage argument: seeds a cut-short call finished are kept
+      eval_cli.main([*st["eval_args"], "--resume"])
       _mark_done(eval_dir, st["eval_args"])
       timings["eval_s"] = time.perf_counter() - t0
     summary = json.loads((eval_dir / "summary.json").read_text())

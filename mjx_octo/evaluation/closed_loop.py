@@ -318,17 +318,27 @@ def run_closed_loop(policy: Any, num_envs: int, seed: int, renderer: Any = None,
 
 def run_seeds(policy: Any, seeds: Sequence[int], num_envs: int, renderer: Any = None,
               max_steps: int | None = None, progress: bool = True, env: Any = None,
-              record_video_envs: int = 0, checkpoint_step: int | None = None
+              record_video_envs: int = 0, checkpoint_step: int | None = None,
+              reuse: Callable[[int], EpisodeResults | None] | None = None,
+              on_result: Callable[[EpisodeResults], None] | None = None
               ) -> list[EpisodeResults]:
-  """One ``run_closed_loop`` per seed, with a progress bar over seeds."""
+  """One ``run_closed_loop`` per seed, with a progress bar over seeds.
+
+  ``reuse(seed)`` may return a seed's earlier results, which are then not run again;
+  ``on_result`` gets each newly run seed's results as soon as it ends (to save them).
+  """
   out = []
   seeds = list(seeds)
   bar = _progress(len(seeds), progress and len(seeds) > 1,
                   f"{getattr(policy, 'name', 'policy')} seeds", unit="seed")
   for s in seeds:
-    r = run_closed_loop(policy, num_envs, s, renderer=renderer, max_steps=max_steps,
-                        progress=progress, env=env, record_video_envs=record_video_envs,
-                        checkpoint_step=checkpoint_step)
+    r = reuse(s) if reuse is not None else None
+    if r is None:
+      r = run_closed_loop(policy, num_envs, s, renderer=renderer, max_steps=max_steps,
+                          progress=progress, env=env, record_video_envs=record_video_envs,
+                          checkpoint_step=checkpoint_step)
+      if on_result is not None:
+        on_result(r)
     out.append(r)
     if bar is not None:
       bar.update(1)
