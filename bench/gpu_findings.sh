@@ -6,8 +6,9 @@
 # interrupted finetune or eval.
 # A two-variant finding at 25K steps each is ~20 min of H200 time, 3 calls; at --ft-steps 12000 it
 # took 2 calls (987 s of findings time, 2026-12-22, docs/device_runs/2026-12-22_h200_findings_cameras).
-# One variant at 25K with a held-out set (finding_num_demos, H100, 2026-12-22) filled a DEADLINE=560
-# call with its demos, build and training (535 s), then a DEADLINE=220 call ran its eval (142-155 s).
+# One variant at 25K with a held-out set (finding_num_demos, H100, 2026-12-22) did its demos, build,
+# training and most or all of its eval in a DEADLINE=560 call (535 s of train.findings); a second
+# call (DEADLINE=220) then reran the eval (142-155 s), which now keeps the seeds the first finished.
 # The device run adds only operational settings to the preset (fused steps, plain log lines,
 # sparser checkpoints); they do not change training (tests/test_finetune_resume.py), though
 # --log-every sets the span each logged loss is the mean of (the table's final train loss).

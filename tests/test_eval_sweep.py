@@ -193,43 +193,65 @@ def test_resume_keeps_the_seeds_a_cut_run_finished(real_stack, tmp_path, monkeyp
   from train.eval import main
   full = tmp_path / "full"
   main(["--policy", "random", "--video-episodes", "0", "--out", str(full), *COMMON])
-  real, calls = cl.run_closed_loop, []
+  real, calls, stop = cl.run_closed_loop, [], {"at_seed_1": True}
 
   def run(policy, num_envs, seed, **kw):
     calls.append(seed)
-    if seed == 1 and stop_at_seed_1:
+    if seed == 1 and stop["at_seed_1"]:
       raise KeyboardInterrupt  # what SIGTERM's kill leaves: seed 0 on disk, no summary
     return real(policy, num_envs, seed, **kw)
 
   monkeypatch.setattr(cl, "run_closed_loop", run)
   cut = tmp_path / "cut"
   args = ["--policy", "random", "--video-episodes", "0", "--out", str(cut), *COMMON]
-  stop_at_seed_1 = True
-  with pytest.raises(KeyboardInterrupt):
-    main(args)
-  assert (cut / "partial" / "seed_0.npz").exists() and not (cut / "summary.json").exists()
 
-  stop_at_seed_1, calls[:] = False, []
-  s = main([*args, "--resume", "--name", "renamed"])  # a label is no reason to rerun
+  def cut_then_resume(*extra_cut, resume=("--resume",)):
+    stop["at_seed_1"] = True
+    with pytest.raises(KeyboardInterrupt):
+      main([*args, *extra_cut])
+    stop["at_seed_1"], calls[:] = False, []
+    capsys.readouterr()
+    s = main([*args, *resume])
+    return s, capsys.readouterr().out
+
+  # a label and a video are no reason to rerun; the video draws a reused episode too
+  s, log = cut_then_resume(resume=("--resume", "--name", "renamed", "--video-episodes", "4"))
   assert calls == [1] and s["reused_seeds"] == [{"seed": 0, "checkpoint_step": None}]
-  assert "seed 0: reused" in capsys.readouterr().out
+  assert "seed 0: reused" in log
+  assert {v["seed"] for v in s["files"]["video_episodes"]} == {0, 1}
   a, b = ep_io.read_csv(full / "episodes.csv"), ep_io.read_csv(cut / "episodes.csv")
   assert {r.policy for r in b} == {"renamed"}
   assert [dataclasses.replace(r, policy="") for r in a] == [
       dataclasses.replace(r, policy="") for r in b]  # the same episodes, outcomes and distances
   assert not (cut / "partial").exists()  # a finished sweep leaves no partial files
 
-  # another setting that reaches the policy: the saved seed is not reused
-  stop_at_seed_1 = True
+  # another setting that reaches the policy: the saved seed runs again, and the log says why
+  s, log = cut_then_resume("--sampler", "official")
+  assert calls == [0, 1] and s["reused_seeds"] == []
+  assert "settings sampler: 'official' -> 'clip-x0'" in log
+
+  # a damaged file (a crash mid-write) runs again instead of failing the sweep
+  stop["at_seed_1"] = True
   with pytest.raises(KeyboardInterrupt):
-    main([*args, "--sampler", "official"])
-  stop_at_seed_1, calls[:] = False, []
+    main(args)
+  (cut / "partial" / "seed_0.npz").write_bytes(b"PK\x03\x04 cut short")
+  stop["at_seed_1"], calls[:] = False, []
   main([*args, "--resume"])
-  assert calls == [0, 1]
-  assert "made with other settings or another checkpoint" in capsys.readouterr().out
+  assert calls == [0, 1] and "unreadable" in capsys.readouterr().out
+
+  # a plain run starts clean, so a later --resume cannot take a seed from before it
+  stop["at_seed_1"] = True
+  with pytest.raises(KeyboardInterrupt):
+    main(args)
+  stale = (cut / "partial" / "seed_0.npz").read_bytes()
+  with pytest.raises(KeyboardInterrupt):
+    main([*args, "--seeds", "1,0"])  # the plain rerun dies at once, before any seed is saved
+  assert not (cut / "partial").exists() and stale
 
 
-def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path):
+def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path, monkeypatch):
+  import os
+
   from mjx_octo.evaluation import partial
   ckpt = tmp_path / "ckpt"
   (ckpt / "params").mkdir(parents=True)
@@ -240,5 +262,13 @@ def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path):
   assert partial.fingerprint({**cfg, "name": "b", "progress": False, "out": "y"}) == fp
   assert partial.fingerprint({**cfg, "max_steps": 100}) != fp
   assert partial.fingerprint({**cfg, "seeds": "1,2"}) != fp  # a loader is handed the first seed
-  (ckpt / "params" / "w.bin").write_bytes(b"123456")  # retrained into the same dir
+  monkeypatch.setenv("MJX_OCTO_SPIECE_MODEL", "/some/spiece.model")
   assert partial.fingerprint(cfg) != fp
+  monkeypatch.delenv("MJX_OCTO_SPIECE_MODEL")
+  # an eval whose --out lies inside the checkpoint dir does not change the checkpoint's identity
+  (ckpt / "eval" / "partial").mkdir(parents=True)
+  (ckpt / "eval" / "partial" / "seed_0.npz").write_bytes(b"x")
+  assert partial.fingerprint(cfg, ckpt / "eval") == fp
+  st = (ckpt / "params" / "w.bin").stat()  # retrained into the same dir: same size, new mtime
+  os.utime(ckpt / "params" / "w.bin", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+  assert partial.fingerprint(cfg, ckpt / "eval") != fp

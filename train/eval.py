@@ -167,18 +167,18 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
                  sampler=cfg.sampler, num_samples=cfg.num_samples,
                  ensemble=cfg.ensemble_exp_weight if cfg.ensemble else None, seed=seeds[0])
-  fp = partial.fingerprint(to_dict(cfg))
+  fp = partial.fingerprint(to_dict(cfg), out)
+  if not cfg.resume:
+    partial.clear(out)  # so a later --resume never takes a seed from before this run
   reused: list[dict[str, Any]] = []
 
-  def reuse(step: int | None):
-    def load(seed: int):
-      r, why = partial.load(out, seed, step, fp)
-      if r is not None:
-        reused.append({"seed": seed, "checkpoint_step": step})
-      if r is not None or why != "none saved":
-        print(f"[eval] --resume, seed {seed}: {why}", flush=True)
-      return r
-    return load if cfg.resume else None
+  def reuse_seed(seed: int, step: int | None):
+    r, why = partial.load(out, seed, step, fp)
+    if r is not None:
+      reused.append({"seed": seed, "checkpoint_step": step})
+    if why != "none saved":
+      print(f"[eval] --resume, seed {seed}: {why}", flush=True)
+    return r
 
   renderer = None
   curve, records, results, policy = [], [], [], None
@@ -211,7 +211,9 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
             f"cap {cfg.max_steps} steps", flush=True)
       res = run_seeds(policy, seeds, cfg.num_envs, renderer=renderer if needs_images else None,
                       max_steps=cfg.max_steps, progress=cfg.progress, checkpoint_step=c["step"],
-                      reuse=reuse(c["step"]), on_result=lambda r: partial.save(out, r, fp))
+                      reuse=(lambda seed, step=c["step"]: reuse_seed(seed, step))
+                      if cfg.resume else None,
+                      on_result=lambda r: partial.save_or_warn(out, r, fp))
       for r in res:
         if cfg.name:
           r.policy = cfg.name

@@ -324,9 +324,13 @@ def run_seeds(policy: Any, seeds: Sequence[int], num_envs: int, renderer: Any = 
               ) -> list[EpisodeResults]:
   """One ``run_closed_loop`` per seed, with a progress bar over seeds.
 
-  ``reuse(seed)`` may return a seed's earlier results, which are then not run again;
-  ``on_result`` gets each newly run seed's results as soon as it ends (to save them).
+  ``reuse(seed)`` may return a seed's earlier results, which are then not run again (they may
+  lack ``frames``: reuse and ``record_video_envs`` do not mix); ``on_result`` gets each newly
+  run seed's results as soon as it ends (to save them).
   """
+  if reuse is not None and record_video_envs:
+    raise ValueError("run_seeds: reuse= gives back results without the frames that "
+                     f"record_video_envs={record_video_envs} asks for")
   out = []
   seeds = list(seeds)
   bar = _progress(len(seeds), progress and len(seeds) > 1,

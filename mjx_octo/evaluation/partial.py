@@ -1,9 +1,11 @@
 """Per-seed eval results on disk, so a sweep cut short (a device call's deadline, SIGTERM) resumes.
 
 Each finished seed is written at once to ``OUT/partial/seed_<s>[_step_<n>].npz`` (temp file,
-then rename). ``train.eval --resume`` reuses a seed's file only when its fingerprint, a digest
-of every setting that changes an episode plus the checkpoint files' sizes and mtimes, equals the
-current run's; anything else reruns that seed. A finished sweep removes the folder.
+fsync, then rename). ``train.eval --resume`` reuses a seed's file only when its fingerprint
+matches the current run's: every setting that reaches an episode or the policy, the ``MJX_OCTO_*``
+environment, and the checkpoint files' sizes and mtimes. Anything else reruns that seed. A
+plain run (no ``--resume``) starts by removing the folder, and a finished sweep removes it too.
+Not covered: a code change between the two runs.
 """
 
 from __future__ import annotations
@@ -26,60 +28,87 @@ FORMAT_VERSION = 1
 # one: a policy loader is handed the first seed)
 NEUTRAL_FIELDS = ("out", "name", "progress", "resume", "video_episodes", "video_fps",
                   "num_render_workers", "tables_from", "preset")
+ENV_PREFIX = "MJX_OCTO_"  # the package's own switches (tokenizer, model files, ...)
 _ARRAYS = ("success", "steps", "start_distance", "final_distance", "min_distance", "target",
            "init_qpos", "qpos_traj", "dist_traj")
-_CHECKPOINT_FILES_MAX = 10_000
 
 
-def _checkpoint_identity(path: str | None) -> list[Any]:
-  """(relpath, size, mtime_ns) of every file under ``path``: a retrained checkpoint differs."""
+def _checkpoint_digest(path: str | None, skip: Path | None) -> str:
+  """A digest of (relpath, size, mtime_ns) of the checkpoint's files: a retrain changes it.
+
+  ``skip`` (the eval's own ``--out``, if it lies inside the checkpoint dir) is left out, so the
+  eval's own writes do not change the checkpoint's identity.
+  """
   if not path:
-    return []
+    return ""
   root = Path(path)
-  if root.is_file():
-    st = root.stat()
-    return [[root.name, st.st_size, st.st_mtime_ns]]
-  if not root.is_dir():
-    return []
-  files = []
-  for p in sorted(root.rglob("*")):
-    if p.is_file():
-      st = p.stat()
-      files.append([str(p.relative_to(root)), st.st_size, st.st_mtime_ns])
-      if len(files) >= _CHECKPOINT_FILES_MAX:
-        break
-  return files
+  h = hashlib.sha256()
+  paths = [root] if root.is_file() else sorted(root.rglob("*")) if root.is_dir() else []
+  skip = skip.resolve() if skip is not None else None
+  for p in paths:
+    if not p.is_file() or (skip is not None and p.resolve().is_relative_to(skip)):
+      continue
+    st = p.stat()
+    h.update(json.dumps([str(p.relative_to(root)) if p != root else p.name, st.st_size,
+                         st.st_mtime_ns]).encode())
+  return h.hexdigest()[:16]
 
 
-def fingerprint(config: Mapping[str, Any]) -> str:
-  """A digest of the eval settings that matter to an episode, and of the checkpoint's files."""
-  kept = {k: v for k, v in sorted(config.items()) if k not in NEUTRAL_FIELDS}
-  doc = {"version": FORMAT_VERSION, "config": kept,
-         "checkpoint_files": _checkpoint_identity(config.get("checkpoint"))}
-  return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+def fingerprint(config: Mapping[str, Any], out: Path | None = None) -> dict[str, Any]:
+  """What must match for a saved seed to stand for a fresh one (JSON-able, compared by key)."""
+  settings = {k: v for k, v in sorted(config.items()) if k not in NEUTRAL_FIELDS}
+  env = {k: v for k, v in sorted(os.environ.items()) if k.startswith(ENV_PREFIX)}
+  return json.loads(json.dumps({
+      "version": FORMAT_VERSION, "settings": settings, "env": env,
+      "checkpoint_files": _checkpoint_digest(config.get("checkpoint"), out)}, default=str))
+
+
+def _differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> str:
+  diffs = []
+  for key in ("settings", "env"):
+    a, b = saved.get(key) or {}, current.get(key) or {}
+    diffs += [f"{key} {k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
+              if a.get(k) != b.get(k)]
+  if saved.get("checkpoint_files") != current.get("checkpoint_files"):
+    diffs.append("the checkpoint's files changed")
+  if saved.get("version") != current.get("version"):
+    diffs.append(f"format {saved.get('version')} -> {current.get('version')}")
+  return "; ".join(diffs) or "another fingerprint"
 
 
 def seed_path(out: Path, seed: int, checkpoint_step: int | None) -> Path:
+  """One file per (seed, checkpoint step): a training curve keeps each checkpoint's seeds."""
   step = "" if checkpoint_step is None else f"_step_{checkpoint_step}"
   return Path(out) / PARTIAL_DIR / f"seed_{seed}{step}.npz"
 
 
-def save(out: Path, result: EpisodeResults, fp: str) -> Path:
-  """Write one seed's results atomically (what the policy saw, ``frames``, is not kept)."""
+def save(out: Path, result: EpisodeResults, fp: Mapping[str, Any]) -> Path:
+  """Write one seed's results atomically; what the policy saw (``frames``) is not kept."""
   path = seed_path(out, result.seed, result.checkpoint_step)
   path.parent.mkdir(parents=True, exist_ok=True)
-  meta = {"fingerprint": fp, "version": FORMAT_VERSION, "policy": result.policy,
-          "seed": int(result.seed), "wall_s": float(result.wall_s),
-          "num_steps_run": int(result.num_steps_run), "checkpoint_step": result.checkpoint_step}
+  meta = {"fingerprint": fp, "policy": result.policy, "seed": int(result.seed),
+          "wall_s": float(result.wall_s), "num_steps_run": int(result.num_steps_run),
+          "checkpoint_step": result.checkpoint_step}
   arrays = {k: getattr(result, k) for k in _ARRAYS if getattr(result, k) is not None}
   tmp = path.with_name(path.name + ".tmp")
   with open(tmp, "wb") as f:
     np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+    f.flush()
+    os.fsync(f.fileno())
   os.replace(tmp, path)
   return path
 
 
-def load(out: Path, seed: int, checkpoint_step: int | None, fp: str
+def save_or_warn(out: Path, result: EpisodeResults, fp: Mapping[str, Any]) -> None:
+  """A sweep that could finish must not die because its resume file could not be written."""
+  try:
+    save(out, result, fp)
+  except OSError as e:
+    print(f"[eval] warning: could not save seed {result.seed} under {Path(out) / PARTIAL_DIR} "
+          f"({type(e).__name__}: {e}); a --resume run would rerun it", flush=True)
+
+
+def load(out: Path, seed: int, checkpoint_step: int | None, fp: Mapping[str, Any]
          ) -> tuple[EpisodeResults | None, str]:
   """The saved results of one seed if made under ``fp``, else None; and why, for the log."""
   path = seed_path(out, seed, checkpoint_step)
@@ -89,10 +118,11 @@ def load(out: Path, seed: int, checkpoint_step: int | None, fp: str
     with np.load(path, allow_pickle=False) as z:
       meta = json.loads(str(z["meta"]))
       arrays = {k: z[k] for k in _ARRAYS if k in z.files}
-  except (OSError, ValueError, KeyError) as e:
-    return None, f"{path} unreadable ({type(e).__name__}: {e})"
+  except Exception as e:  # noqa: BLE001 - a damaged file (a crash mid-write) means: run again
+    return None, f"{path} unreadable ({type(e).__name__}: {e}), so it runs again"
   if meta.get("fingerprint") != fp:
-    return None, f"{path} was made with other settings or another checkpoint"
+    return None, (f"{path} does not match this run ({_differences(meta.get('fingerprint') or {}, fp)}),"
+                  " so it runs again")
   fields = {f.name for f in dataclasses.fields(EpisodeResults)}
   result = EpisodeResults(policy=meta["policy"], seed=meta["seed"], wall_s=meta["wall_s"],
                           num_steps_run=meta["num_steps_run"],
@@ -102,4 +132,5 @@ def load(out: Path, seed: int, checkpoint_step: int | None, fp: str
 
 
 def clear(out: Path) -> None:
+  """Drop every saved seed (a plain run's fresh start, or a finished sweep's tidy-up)."""
   shutil.rmtree(Path(out) / PARTIAL_DIR, ignore_errors=True)
