@@ -104,12 +104,12 @@ class Variant:
 
 
 ROW_KINDS = ("sample_latency", "sample_throughput", "train")
-IMPLS = ("einsum", "xla", "cudnn")
 
 
 def parse_rows(text: str) -> list[Variant]:
   """``--rows`` specs, ``kind:batch[:dtype[:impl[:remat]]]`` (e.g. ``train:256:bf16:xla``): one
   side-by-side question in one short call, instead of the whole plan's order."""
+  from mjx_octo.octo.components.transformer import ATTENTION_IMPLS  # the model's own list
   rows = []
   for spec in (s.strip() for s in text.split(",") if s.strip()):
     parts = spec.split(":")
@@ -122,8 +122,8 @@ def parse_rows(text: str) -> list[Variant]:
       raise ValueError(f"{spec!r}: batch {parts[1]!r} is not a positive integer")
     if dtype not in DTYPES:
       raise ValueError(f"{spec!r}: dtype {dtype!r} is not one of {', '.join(DTYPES)}")
-    if impl not in IMPLS:
-      raise ValueError(f"{spec!r}: attention {impl!r} is not one of {', '.join(IMPLS)}")
+    if impl not in ATTENTION_IMPLS:
+      raise ValueError(f"{spec!r}: attention {impl!r} is not one of {', '.join(ATTENTION_IMPLS)}")
     if len(parts) == 5 and (parts[4] != "remat" or parts[0] != "train"):
       raise ValueError(f"{spec!r}: the fifth field can only be 'remat', on a train row")
     rows.append(Variant(parts[0], int(parts[1]), dtype, impl, remat=len(parts) == 5))
