@@ -10,7 +10,6 @@ Not covered: a code change between the two runs.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -29,6 +28,7 @@ FORMAT_VERSION = 1
 NEUTRAL_FIELDS = ("out", "name", "progress", "resume", "video_episodes", "video_fps",
                   "num_render_workers", "tables_from", "preset")
 ENV_PREFIX = "MJX_OCTO_"  # the package's own switches (tokenizer, model files, ...)
+# EpisodeResults' array fields, all but frames (what the policy saw), which a resume does not need
 _ARRAYS = ("success", "steps", "start_distance", "final_distance", "min_distance", "target",
            "init_qpos", "qpos_traj", "dist_traj")
 
@@ -123,11 +123,9 @@ def load(out: Path, seed: int, checkpoint_step: int | None, fp: Mapping[str, Any
   if meta.get("fingerprint") != fp:
     return None, (f"{path} does not match this run ({_differences(meta.get('fingerprint') or {}, fp)}),"
                   " so it runs again")
-  fields = {f.name for f in dataclasses.fields(EpisodeResults)}
   result = EpisodeResults(policy=meta["policy"], seed=meta["seed"], wall_s=meta["wall_s"],
                           num_steps_run=meta["num_steps_run"],
-                          checkpoint_step=meta["checkpoint_step"],
-                          **{k: v for k, v in arrays.items() if k in fields})
+                          checkpoint_step=meta["checkpoint_step"], **arrays)
   return result, f"reused {path}"
 
 
