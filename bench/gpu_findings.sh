@@ -9,6 +9,8 @@
 # One variant at 25K with a held-out set (finding_num_demos, H100, 2026-12-22) did its demos, build,
 # training and most or all of its eval in a DEADLINE=560 call (535 s of train.findings); a second
 # call (DEADLINE=220) then reran the eval (142-155 s), which now keeps the seeds the first finished.
+# With 3000 demos (40 s to collect) the first call stopped at step 24,700 of 25K; the second
+# (DEADLINE=230) resumed it and ran the eval in 203 s. 40K steps took 542 s, then 331 s.
 # The device run adds only operational settings to the preset (fused steps, plain log lines,
 # sparser checkpoints); they do not change training (tests/test_finetune_resume.py), though
 # --log-every sets the span each logged loss is the mean of (the table's final train loss).
