@@ -7,6 +7,7 @@ import dataclasses
 import json
 import sys
 import types
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -272,3 +273,59 @@ def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path, mon
   st = (ckpt / "params" / "w.bin").stat()  # retrained into the same dir: same size, new mtime
   os.utime(ckpt / "params" / "w.bin", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
   assert partial.fingerprint(cfg, ckpt / "eval") != fp
+  # the code that ran: a source edit reruns the seed, fresh bytecode does not
+  code = tmp_path / "pkg"
+  (code / "__pycache__").mkdir(parents=True)
+  (code / "env.py").write_text("GAIN = 1.0\n")
+  fp_code = partial.fingerprint(cfg, code_roots=[code])
+  assert fp_code != fp
+  (code / "__pycache__" / "env.cpython-311.pyc").write_bytes(b"\x00")
+  assert partial.fingerprint(cfg, code_roots=[code]) == fp_code
+  (code / "env.py").write_text("GAIN = 2.0\n")
+  changed = partial.fingerprint(cfg, code_roots=[code])
+  assert changed != fp_code and "the code changed" in partial._differences(fp_code, changed)
+
+
+def test_resume_of_a_training_curve_builds_only_what_it_runs(real_stack, tmp_path, monkeypatch,
+                                                             capsys):
+  """A curve cut in its last checkpoint reruns that checkpoint's missing seed alone, and does
+  not build the policies of checkpoints whose seeds are all saved."""
+  import mjx_octo.evaluation.closed_loop as cl
+  import train.eval as ev
+  run = tmp_path / "run"
+  for step in (100, 200):
+    make_tiny_teacher(run / "checkpoints" / str(step), seed=step)
+  args = ["--policy", "teacher", "--checkpoint", str(run), "--training-curve",
+          "--video-episodes", "0", *COMMON]
+  full = ev.main([*args, "--out", str(tmp_path / "full")])
+  real_run, real_build = cl.run_closed_loop, policies.build_policy
+  calls, built, cut = [], [], {"on": True}
+
+  def run_seed(policy, num_envs, seed, checkpoint_step=None, **kw):
+    calls.append((checkpoint_step, seed))
+    if cut["on"] and (checkpoint_step, seed) == (200, 1):
+      raise KeyboardInterrupt
+    return real_run(policy, num_envs, seed, checkpoint_step=checkpoint_step, **kw)
+
+  def build(kind, checkpoint, **kw):
+    built.append(Path(checkpoint).name)
+    return real_build(kind, checkpoint, **kw)
+
+  monkeypatch.setattr(cl, "run_closed_loop", run_seed)
+  monkeypatch.setattr(policies, "build_policy", build)
+  out = ["--out", str(tmp_path / "cut")]
+  with pytest.raises(KeyboardInterrupt):
+    ev.main([*args, *out])
+  assert sorted((tmp_path / "cut" / "partial").iterdir()) == [
+      tmp_path / "cut" / "partial" / f for f in
+      ("seed_0_step_100.npz", "seed_0_step_200.npz", "seed_1_step_100.npz")]
+  cut["on"], calls[:], built[:] = False, [], []
+  capsys.readouterr()
+  s = ev.main([*args, *out, "--resume"])
+  assert calls == [(200, 1)] and built == ["200"]
+  assert "checkpoint step 100: all 2 seed(s) reused" in capsys.readouterr().out
+  assert [c["pooled"] for c in s["curve"]] == [c["pooled"] for c in full["curve"]]
+  assert len(s["reused_seeds"]) == 3
+  a = ep_io.read_csv(tmp_path / "full" / "episodes.csv")
+  b = ep_io.read_csv(tmp_path / "cut" / "episodes.csv")
+  assert a == b  # the same episodes, step by step

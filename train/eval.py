@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import importlib
+import importlib.util
 import json
 import math
 import sys
@@ -94,6 +95,15 @@ def _nearest_loss(losses: dict[int, float], step: int) -> float | None:
   return losses[max(le)] if le else None
 
 
+def _code_roots() -> list[Path]:
+  """The packages an episode runs through, for --resume's fingerprint."""
+  roots = []
+  for name in ("mjx_octo", "render", "train"):
+    spec = importlib.util.find_spec(name)
+    roots += [Path(p) for p in (spec.submodule_search_locations or [])] if spec else []
+  return roots
+
+
 def _device_desc() -> dict[str, Any]:
   import jax
   d = jax.devices()[0]
@@ -167,53 +177,63 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
                  sampler=cfg.sampler, num_samples=cfg.num_samples,
                  ensemble=cfg.ensemble_exp_weight if cfg.ensemble else None, seed=seeds[0])
-  fp = partial.fingerprint(to_dict(cfg), out)
+  fp = partial.fingerprint(to_dict(cfg), out, code_roots=_code_roots())
   if not cfg.resume:
     partial.clear(out)  # so a later --resume never takes a seed from before this run
   reused: list[dict[str, Any]] = []
 
-  def reuse_seed(seed: int, step: int | None):
-    r, why = partial.load(out, seed, step, fp)
-    if r is not None:
-      reused.append({"seed": seed, "checkpoint_step": step})
-    if why != "none saved":
-      print(f"[eval] --resume, seed {seed}: {why}", flush=True)
-    return r
+  def saved_seeds(step: int | None) -> dict[int, Any]:
+    if not cfg.resume:
+      return {}
+    found = {}
+    for seed in seeds:
+      r, why = partial.load(out, seed, step, fp)
+      if r is not None:
+        found[seed] = r
+        reused.append({"seed": seed, "checkpoint_step": step})
+      if why != "none saved":
+        print(f"[eval] --resume, seed {seed}: {why}", flush=True)
+    return found
 
   renderer = None
   curve, records, results, policy = [], [], [], None
   try:
     for i, c in enumerate(ckpts):
-      policy = build_policy(cfg.policy, c["checkpoint"], **options)
-      if cfg.num_samples > 1 and not hasattr(policy, "num_samples"):
-        raise SystemExit(f"--num-samples {cfg.num_samples}: --policy {cfg.policy} does not "
-                         "sample diffusion chunks (Octo policies only)")
-      if cfg.ensemble and not hasattr(policy, "ensemble"):
-        raise SystemExit(f"--ensemble: --policy {cfg.policy} predicts no action chunks "
-                         "(Octo policies only)")
       last = i == len(ckpts) - 1
-      needs_images = bool(policy.needs_images)
-      if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):
-        from render.batch_renderer import BatchRenderer
-        trained_look = dict(getattr(policy, "render_kwargs", None) or {})
-        look = {**trained_look, **({} if cfg.shadows is None else {"shadows": cfg.shadows})}
-        renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
-                                 readback=cfg.render_readback, **look)
-        if look != trained_look and needs_images:
-          print(f"[eval] --shadows {cfg.shadows}: rendering {renderer.look}, not the training "
-                f"frames' look {trained_look or '(renderer defaults)'}: a deliberate visual shift",
-                flush=True)
-        elif trained_look:
-          print(f"[eval] rendering as the training frames were: {renderer.look} "
-                "(offsamples None = the model's MSAA)", flush=True)
-      tag = f" checkpoint step {c['step']}" if c["step"] is not None else ""
-      print(f"[eval] {cfg.name or policy.name}{tag}: {len(seeds)} seed(s) x {cfg.num_envs} envs, "
-            f"cap {cfg.max_steps} steps", flush=True)
-      res = run_seeds(policy, seeds, cfg.num_envs, renderer=renderer if needs_images else None,
-                      max_steps=cfg.max_steps, progress=cfg.progress, checkpoint_step=c["step"],
-                      reuse=(lambda seed, step=c["step"]: reuse_seed(seed, step))
-                      if cfg.resume else None,
-                      on_result=lambda r: partial.save_or_warn(out, r, fp))
+      saved = saved_seeds(c["step"])
+      if not last and len(saved) == len(seeds):
+        # a training curve's earlier checkpoint with every seed saved: no policy to build
+        print(f"[eval] checkpoint step {c['step']}: all {len(seeds)} seed(s) reused", flush=True)
+        res = [saved[seed] for seed in seeds]
+      else:
+        policy = build_policy(cfg.policy, c["checkpoint"], **options)
+        if cfg.num_samples > 1 and not hasattr(policy, "num_samples"):
+          raise SystemExit(f"--num-samples {cfg.num_samples}: --policy {cfg.policy} does not "
+                           "sample diffusion chunks (Octo policies only)")
+        if cfg.ensemble and not hasattr(policy, "ensemble"):
+          raise SystemExit(f"--ensemble: --policy {cfg.policy} predicts no action chunks "
+                           "(Octo policies only)")
+        needs_images = bool(policy.needs_images)
+        if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):
+          from render.batch_renderer import BatchRenderer
+          trained_look = dict(getattr(policy, "render_kwargs", None) or {})
+          look = {**trained_look, **({} if cfg.shadows is None else {"shadows": cfg.shadows})}
+          renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
+                                   readback=cfg.render_readback, **look)
+          if look != trained_look and needs_images:
+            print(f"[eval] --shadows {cfg.shadows}: rendering {renderer.look}, not the training "
+                  f"frames' look {trained_look or '(renderer defaults)'}: a deliberate visual shift",
+                  flush=True)
+          elif trained_look:
+            print(f"[eval] rendering as the training frames were: {renderer.look} "
+                  "(offsamples None = the model's MSAA)", flush=True)
+        tag = f" checkpoint step {c['step']}" if c["step"] is not None else ""
+        print(f"[eval] {cfg.name or policy.name}{tag}: {len(seeds)} seed(s) x {cfg.num_envs} "
+              f"envs, cap {cfg.max_steps} steps", flush=True)
+        res = run_seeds(policy, seeds, cfg.num_envs, renderer=renderer if needs_images else None,
+                        max_steps=cfg.max_steps, progress=cfg.progress, checkpoint_step=c["step"],
+                        reuse=saved.get if cfg.resume else None,
+                        on_result=lambda r: partial.save_or_warn(out, r, fp))
       for r in res:
         if cfg.name:
           r.policy = cfg.name

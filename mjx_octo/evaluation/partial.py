@@ -3,9 +3,9 @@
 Each finished seed is written at once to ``OUT/partial/seed_<s>[_step_<n>].npz`` (temp file,
 fsync, then rename). ``train.eval --resume`` reuses a seed's file only when its fingerprint
 matches the current run's: every setting that reaches an episode or the policy, the ``MJX_OCTO_*``
-environment, and the checkpoint files' sizes and mtimes. Anything else reruns that seed. A
-plain run (no ``--resume``) starts by removing the folder, and a finished sweep removes it too.
-Not covered: a code change between the two runs.
+environment, the checkpoint files' sizes and mtimes, and the contents of the code that ran
+(the caller's ``code_roots``). Anything else reruns that seed. A plain run (no ``--resume``)
+starts by removing the folder, and a finished sweep removes it too.
 """
 
 from __future__ import annotations
@@ -15,14 +15,14 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from mjx_octo.evaluation.closed_loop import EpisodeResults
 
 PARTIAL_DIR = "partial"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 # settings that do not change which episodes run or how the policy acts in them ("seeds" is not
 # one: a policy loader is handed the first seed)
 NEUTRAL_FIELDS = ("out", "name", "progress", "resume", "video_episodes", "video_fps",
@@ -54,13 +54,32 @@ def _checkpoint_digest(path: str | None, skip: Path | None) -> str:
   return h.hexdigest()[:16]
 
 
-def fingerprint(config: Mapping[str, Any], out: Path | None = None) -> dict[str, Any]:
+def code_digest(roots: Sequence[Path]) -> str:
+  """A digest of every source and data file under ``roots`` (by content; bytecode left out).
+
+  A fix to the env, the renderer or the policy between a cut run and its resume would otherwise
+  mix episodes of two programs in one table.
+  """
+  h = hashlib.sha256()
+  for root in roots:
+    root = Path(root)
+    for p in sorted(root.rglob("*")):
+      if not p.is_file() or "__pycache__" in p.parts or p.suffix == ".pyc":
+        continue
+      h.update(f"{root.name}/{p.relative_to(root)}\0".encode())
+      h.update(hashlib.sha256(p.read_bytes()).digest())
+  return h.hexdigest()[:16]
+
+
+def fingerprint(config: Mapping[str, Any], out: Path | None = None,
+                code_roots: Sequence[Path] = ()) -> dict[str, Any]:
   """What must match for a saved seed to stand for a fresh one (JSON-able, compared by key)."""
   settings = {k: v for k, v in sorted(config.items()) if k not in NEUTRAL_FIELDS}
   env = {k: v for k, v in sorted(os.environ.items()) if k.startswith(ENV_PREFIX)}
   return json.loads(json.dumps({
       "version": FORMAT_VERSION, "settings": settings, "env": env,
-      "checkpoint_files": _checkpoint_digest(config.get("checkpoint"), out)}, default=str))
+      "checkpoint_files": _checkpoint_digest(config.get("checkpoint"), out),
+      "code": code_digest(code_roots)}, default=str))
 
 
 def _differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> str:
@@ -71,6 +90,8 @@ def _differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> str:
               if a.get(k) != b.get(k)]
   if saved.get("checkpoint_files") != current.get("checkpoint_files"):
     diffs.append("the checkpoint's files changed")
+  if saved.get("code") != current.get("code"):
+    diffs.append("the code changed")
   if saved.get("version") != current.get("version"):
     diffs.append(f"format {saved.get('version')} -> {current.get('version')}")
   return "; ".join(diffs) or "another fingerprint"
