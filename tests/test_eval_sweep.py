@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import sys
 import types
@@ -150,7 +151,9 @@ def test_tiny_sweep_end_to_end(real_stack, tmp_path, capsys):
   assert s_t["name"] == "teacher-stoch" and s_t["info"]["params"] > 0
   assert s_t["render"]["shadows"] is True and s_r["render"] is None  # --shadows reached the video
   video = tmp_path / "teacher_eval" / s_t["files"]["video"]
-  assert video.suffix in (".mp4", ".gif") and video.stat().st_size > 1000
+  # MP4 wherever ffmpeg is installed (pyproject pins imageio-ffmpeg); GIF only without it
+  has_ffmpeg = importlib.util.find_spec("imageio_ffmpeg") is not None
+  assert video.suffix == (".mp4" if has_ffmpeg else ".gif") and video.stat().st_size > 1000
   # Same seeds, same episodes, whatever the policy.
   t_recs = ep_io.read_csv(tmp_path / "teacher_eval" / "episodes.csv")
   r_recs = ep_io.read_csv(tmp_path / "rand_eval" / "episodes.csv")
