@@ -1,11 +1,12 @@
-"""train.compare: pairing two evals episode by episode, the McNemar table, and its refusals."""
+"""train.compare: pairing two evals episode by episode, the McNemar table, its refusals, and
+Cochran's Q over three or more evals."""
 
 import json
 
 import pytest
 
 from mjx_octo.evaluation import episodes as ep_io
-from mjx_octo.evaluation.stats import mcnemar_exact
+from mjx_octo.evaluation.stats import cochran_q, mcnemar_exact
 from train import compare
 
 
@@ -108,10 +109,41 @@ def test_refuses_unmatched_or_different_episodes(tmp_path):
     compare.main([a, moved])
   with pytest.raises(SystemExit, match=r"nowhere: no episodes.csv there"):
     compare.main([a, str(tmp_path / "nowhere")])
-  with pytest.raises(SystemExit, match="give two evals"):
+  with pytest.raises(SystemExit, match="give two or more evals"):
     compare.main([a])
+  with pytest.raises(SystemExit, match="--names takes one label per eval"):
+    compare.main([a, a, a, "--names", "x", "y"])
   for bad in ("0", "nan"):
     with pytest.raises(SystemExit, match="--distance-bins must be > 0"):
       compare.main([a, a, "--distance-bins", bad])
     with pytest.raises(SystemExit, match="--height-bins must be > 0"):
       compare.main([a, a, "--height-bins", bad])
+
+
+def test_three_evals_get_cochrans_q_on_the_episodes_all_hold(tmp_path, capsys):
+  """One recipe's training seeds: each eval's rate on the shared episodes, per seed too, and
+  Cochran's Q; flags may come before or after the evals, and --names takes one label each."""
+  import numpy as np
+  runs = [[1, 1, 1, 1, 0, 0, 0, 0], [1, 1, 0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1, 0, 0]]
+  a = write(tmp_path / "s0", records("s0", runs[0]))
+  b = write(tmp_path / "s1", records("s1", runs[1]))
+  c = write(tmp_path / "s2", records("s2", runs[2]) + records("s2", [1, 1], seeds=(2,)))
+  doc = compare.main(["--names", "seed 0", "seed 1", "seed 2", a, b, c, "--common-only",
+                      "--out", str(tmp_path / "cmp")])
+  q, p = cochran_q(np.array(runs, bool).T)
+  top = doc["rows"][0]
+  assert top["group"] == "all" and top["episodes"] == doc["episodes_compared"] == 8
+  assert top["rates"] == [0.5, 0.25, 0.75] and top["cochran_q"] == pytest.approx(q)
+  assert top["p_value"] == pytest.approx(p)
+  assert [r["group"] for r in doc["rows"]] == ["all", "seed 0", "seed 1"]
+  assert doc["rows"][1]["rates"] == [1.0, 0.5, 1.0]
+  assert doc["verdict"].startswith(f"the 3 evals differ (Cochran's Q = 6.00, p = {p:.3g} < 0.05)")
+  assert "C has 10" in doc["verdict"]
+  md = (tmp_path / "cmp" / "compare.md").read_text()
+  header = next(ln for ln in md.splitlines() if ln.startswith("| episodes"))
+  assert [h.strip() for h in header.split("|")[1:-1]] == [
+      "episodes", "n", "A: seed 0", "B: seed 1", "C: seed 2", "Cochran's Q", "p"]
+  assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["sd"] == pytest.approx(0.25)
+  # without --common-only an episode one eval lacks is an error, as for two
+  with pytest.raises(SystemExit, match="missing from"):
+    compare.main([a, b, c])

@@ -1,5 +1,5 @@
-"""Wilson intervals against published values, pooling over seeds, steps to success, tables, and
-the exact McNemar test of paired episodes."""
+"""Wilson intervals against published values, pooling over seeds, steps to success, tables, the
+exact McNemar test of paired episodes, and Cochran's Q over several runs."""
 
 import math
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from mjx_octo.evaluation import tables
-from mjx_octo.evaluation.stats import (fmt_p, mcnemar_exact, paired_counts, pooled_stats,
-                                      success_stats, wilson_interval)
+from mjx_octo.evaluation.stats import (cochran_q, fmt_p, mcnemar_exact, paired_counts,
+                                      pooled_stats, success_stats, wilson_interval)
 
 # (successes, n) -> Wilson 95% interval (z = 1.96), as quoted in the literature
 # (e.g. Newcombe 1998, Brown, Cai & DasGupta 2001) and by statsmodels' proportion_confint.
@@ -120,6 +120,8 @@ def test_mcnemar_exact_equals_scipys_binomial_test():
   # past the float range the exact value underflows to 0, shown as such, never as "0"
   assert mcnemar_exact(0, 1100) == 0.0 and fmt_p(mcnemar_exact(0, 1100)) == "< 1e-300"
   assert fmt_p(mcnemar_exact(45, 321)) == "1.7e-52"
+  assert (fmt_p(0.0498), fmt_p(0.05), fmt_p(0.051), fmt_p(0.0494)) == ("0.0498", "0.05", "0.051",
+                                                                      "0.049")
 
 
 def test_paired_counts():
@@ -130,3 +132,21 @@ def test_paired_counts():
   assert c.to_dict()["p_value"] == mcnemar_exact(2, 1) == 1.0
   with pytest.raises(ValueError, match="pair them first"):
     paired_counts(a, b[:5])
+
+
+def test_cochran_q_known_value_and_mcnemar_case():
+  # 12 episodes x 3 runs; statsmodels' cochrans_q gives Q = 6.8889, p = 0.031922 (df 2)
+  x = np.array([[1, 1, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1], [1, 1, 0], [0, 0, 0], [1, 0, 1],
+                [1, 1, 0], [1, 1, 0], [0, 1, 0], [1, 1, 1], [1, 0, 0]], bool)
+  q, p = cochran_q(x)
+  assert q == pytest.approx(62 / 9, rel=1e-12) and p == pytest.approx(0.031922491834895705, rel=1e-9)
+  # two runs: Q is McNemar's chi-square without continuity correction, (b - c)^2 / (b + c)
+  a = np.array([1] * 7 + [0] * 2 + [1] * 5 + [0] * 6, bool)
+  b = np.array([0] * 7 + [1] * 2 + [1] * 5 + [0] * 6, bool)
+  q2, p2 = cochran_q(np.stack([a, b], axis=1))
+  assert q2 == pytest.approx((7 - 2) ** 2 / 9) and p2 == pytest.approx(math.erfc(math.sqrt(q2 / 2)))
+  # identical runs, or only all-or-nothing episodes: no evidence of a difference
+  assert cochran_q(np.stack([a, a, a], axis=1)) == (0.0, 1.0)
+  assert cochran_q(np.zeros((5, 3), bool)) == (0.0, 1.0)
+  with pytest.raises(ValueError, match="runs >= 2"):
+    cochran_q(a[:, None])

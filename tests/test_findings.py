@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mjx_octo.config import ConfigError, cli
@@ -18,7 +19,7 @@ from train.eval import EvalConfig
 
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
-           "finding_proprio", "finding_cpu_smoke")
+           "finding_proprio", "finding_train_seed", "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -177,6 +178,11 @@ def test_shipped_presets_plan(name):
     assert len({s["demos_dir"] for s in steps}) == 3
     assert [s["demos_args"][s["demos_args"].index("--action-noise") + 1]
             if "--action-noise" in s["demos_args"] else "0.0" for s in steps] == ["0.0", "0.3", "1.0"]
+  if name == "finding_train_seed":  # two datasets, three training seeds each, grouped
+    assert len({s["demos_dir"] for s in steps}) == 2
+    assert [(s["demos"]["num_episodes"], s["variant"]["group"],
+             s["ft_args"][s["ft_args"].index("--seed") + 1]) for s in steps] == [
+        (n, f"{n} demos", str(seed)) for n in (300, 1000) for seed in (0, 1, 2)]
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [s["ft_args"][s["ft_args"].index("--proprio") + 1] for s in steps] == ["none", "qpos"]
@@ -335,3 +341,46 @@ def test_paired_note_against_the_first_variant(tmp_path):
   rows.append({"variant": "gone", "eval": {"dir": str(tmp_path / "gone")}})
   note = F.paired_notes(rows)
   assert "'gone' not paired with 'both' (train.compare: " in note and "no episodes.csv" in note
+
+
+def test_spread_note_over_the_repeats_of_one_recipe(tmp_path):
+  """Variants sharing a "group" are compared on the episodes all of them ran (Cochran's Q);
+  ungrouped variants and a group of one are left out."""
+  from mjx_octo.evaluation import episodes as ep_io
+  from mjx_octo.evaluation.stats import cochran_q
+
+  def eval_dir(name, successes, group, episodes=None):
+    d = tmp_path / name
+    d.mkdir()
+    episodes = range(len(successes)) if episodes is None else episodes
+    recs = [ep_io.EpisodeRecord(policy=name, seed=1, episode=e, success=bool(s), steps=9,
+                                start_distance=0.2, final_distance=0.1, min_distance=0.1,
+                                target=(0.3, 0.01 * e, 0.5), init_qpos=(0.0,) * 7)
+            for e, s in zip(episodes, successes)]
+    ep_io.write_csv(d / "episodes.csv", recs)
+    return {"variant": name, "group": group, "eval": {"dir": str(d)}}
+
+  runs = [[1, 1, 1, 1, 0, 1, 0, 0], [1, 0, 1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1, 1, 0]]
+  rows = [eval_dir("plain", [1, 0, 1, 0, 1, 0, 1, 0], ""),
+          eval_dir("s0", runs[0], "300 demos"),
+          # run s1 holds one more episode (8) and lacks none: only the shared 8 count
+          eval_dir("s1", runs[1] + [1], "300 demos", episodes=range(9)),
+          eval_dir("s2", runs[2], "300 demos"),
+          eval_dir("alone", [1] * 8, "1000 demos")]
+  note = F.spread_notes(rows)
+  q, p = cochran_q(np.array(runs, bool).T)
+  assert note.startswith("Repeats of one recipe: '300 demos', 3 runs: 62.5%, 37.5%, 87.5% on "
+                         "the 8 episodes all ran (mean 62.5%, sd 25.0 points"), note
+  assert f"Cochran's Q = {q:.2f}" in note and "'1000 demos'" not in note
+  spread = rows[1]["spread"]
+  assert spread["runs"] == ["s0", "s1", "s2"] and spread["episodes"] == 8
+  assert spread["p_value"] == pytest.approx(p) and "spread" not in rows[0]
+  assert F.spread_notes(rows[:1]) == "" and F.spread_notes(rows[-1:]) == ""
+  # a run whose eval cannot be read is said in the note, never an exit
+  rows.append({"variant": "gone", "group": "300 demos", "eval": {"dir": str(tmp_path / "gone")}})
+  assert "'300 demos': not compared (train.compare: " in F.spread_notes(rows)
+
+
+def test_group_must_be_a_string():
+  with pytest.raises(ConfigError, match=r"p\.json: variant 'a': \"group\" must be a string"):
+    F.check_variants([{"name": "a", "group": 3}], "p.json")

@@ -1,4 +1,4 @@
-"""Two evals on identical episodes, compared pair by pair: ``python -m train.compare A B``.
+"""Evals on identical episodes, compared pair by pair: ``python -m train.compare A B``.
 
 A and B are eval dirs of ``train.eval`` (or their ``episodes.csv``). Since the same seed gives
 every policy the same targets and start states, each episode is a matched pair: the table counts
@@ -6,6 +6,8 @@ where both, only A, only B or neither succeeded, and the exact McNemar test on t
 pairs says whether the gap is more than episode-to-episode luck. That is far more sensitive than
 comparing two Wilson intervals. ``--distance-bins 0.2`` splits the counts by start distance
 and ``--height-bins 0.7`` by the target's height (metres), to show where one policy gains.
+Three or more evals (``A B C ...``, e.g. one recipe's training seeds) get Cochran's Q instead,
+McNemar's test for k runs: do they succeed equally often on the episodes all of them hold?
 See docs/EVAL.md.
 """
 
@@ -28,9 +30,9 @@ POSITION_TOL = 1e-5  # metres / radians: CSV floats of one episode, written by t
 
 @dataclasses.dataclass
 class CompareConfig:
-  """Paired comparison of two evals on the same episodes (python -m train.compare A B)."""
-  evals: tyro.conf.Positional[tuple[str, ...]] = ()  # two eval dirs (or episodes.csv files): A B
-  names: tuple[str, ...] = ()  # labels for A and B; default: each file's policy name
+  """Paired comparison of evals on the same episodes (python -m train.compare A B [C ...])."""
+  evals: tyro.conf.Positional[tuple[str, ...]] = ()  # two or more eval dirs (or episodes.csv files)
+  names: tuple[str, ...] = ()  # one label per eval; default: each file's policy name
   distance_bins: tuple[float, ...] = ()  # start-distance edges (m) for per-bin rows, e.g. 0.2
   height_bins: tuple[float, ...] = ()  # target-height (z) edges (m) for per-bin rows, e.g. 0.7
   # compare on the episodes both hold (seeds 0-2 of a 0-3 sweep); off: any unmatched one is an error
@@ -126,31 +128,47 @@ def _row(label: str, counts: Any) -> list[str]:
           str(counts.only_a), str(counts.only_b), str(counts.neither), fmt_p(counts.p_value)]
 
 
+def _episode_groups(a: dict[str, np.ndarray], ia: np.ndarray,
+                    cfg: CompareConfig) -> list[tuple[str, np.ndarray]]:
+  """All compared episodes, then per seed (when several), start-distance and height bins."""
+  seeds = a["seed"][ia]
+  groups = [("all", np.ones(ia.size, bool))]
+  groups += [(f"seed {s}", seeds == s) for s in sorted(set(seeds.tolist()))] if len(
+      set(seeds.tolist())) > 1 else []
+  groups += bin_labels(a["start_distance"][ia], cfg.distance_bins)
+  groups += bin_labels(a["target"][ia, 2], cfg.height_bins, "target z")
+  return groups
+
+
+def _write(out: Path, doc: dict[str, Any], md: list[str]) -> None:
+  write_json(out / "compare.json", doc)
+  tmp = out / ".compare.md.tmp"
+  tmp.write_text("\n".join(md))
+  tmp.replace(out / "compare.md")
+  print(f"[compare] wrote {out}/compare.json, compare.md")
+
+
 def run(cfg: CompareConfig) -> dict[str, Any]:
   from mjx_octo.evaluation.stats import paired_counts
   from mjx_octo.evaluation.tables import markdown_table
 
-  if len(cfg.evals) != 2:
-    raise SystemExit(f"train.compare: give two evals, A and B (got {len(cfg.evals)})")
-  if cfg.names and len(cfg.names) != 2:
-    raise SystemExit(f"train.compare: --names takes two labels (got {len(cfg.names)})")
+  if len(cfg.evals) < 2:
+    raise SystemExit(f"train.compare: give two or more evals, A B [C ...] (got {len(cfg.evals)})")
+  if cfg.names and len(cfg.names) != len(cfg.evals):
+    raise SystemExit(f"train.compare: --names takes one label per eval ({len(cfg.evals)}; got "
+                     f"{len(cfg.names)})")
   for flag, edges in (("--distance-bins", cfg.distance_bins), ("--height-bins", cfg.height_bins)):
     if not all(math.isfinite(e) and e > 0 for e in edges):
       raise SystemExit(f"train.compare: {flag} must be > 0 m (got {edges})")
+  if len(cfg.evals) > 2:
+    return run_many(cfg)
   (pa, a, name_a), (pb, b, name_b) = load(cfg.evals[0]), load(cfg.evals[1])
   name_a, name_b = cfg.names or (name_a, name_b)
   ia, ib = pair(a, b, pa, pb, cfg.common_only)
   coverage = (f"compared on the {ia.size} episodes both hold (A has {a['seed'].size}, B "
               f"{b['seed'].size})" if ia.size < max(a["seed"].size, b["seed"].size) else "")
   sa, sb = a["success"][ia], b["success"][ib]
-  start = a["start_distance"][ia]
-  seeds = a["seed"][ia]
-  groups = [("all", np.ones_like(sa))]
-  groups += [(f"seed {s}", seeds == s) for s in sorted(set(seeds.tolist()))] if len(
-      set(seeds.tolist())) > 1 else []
-  groups += bin_labels(start, cfg.distance_bins)
-  groups += bin_labels(a["target"][ia, 2], cfg.height_bins, "target z")
-  rows = [(label, paired_counts(sa[m], sb[m])) for label, m in groups]
+  rows = [(label, paired_counts(sa[m], sb[m])) for label, m in _episode_groups(a, ia, cfg)]
   header = ["episodes", "n", f"A: {name_a}", f"B: {name_b}", "both", "only A", "only B",
             "neither", "McNemar p"]
   table = markdown_table(header, [_row(label, c) for label, c in rows])
@@ -168,15 +186,69 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
          "common_only": cfg.common_only, "episodes_a": int(a["seed"].size),
          "episodes_b": int(b["seed"].size), "episodes_compared": int(ia.size)}
   if cfg.out:
-    out = Path(cfg.out)
-    write_json(out / "compare.json", doc)
-    md = [f"# {name_a} (A) against {name_b} (B), paired by episode", "",
-          f"A: `{pa}`  ", f"B: `{pb}`", "", table, "", verdict + ".", ""]
-    tmp = out / ".compare.md.tmp"
-    tmp.write_text("\n".join(md))
-    tmp.replace(out / "compare.md")
-    print(f"[compare] wrote {out}/compare.json, compare.md")
+    _write(Path(cfg.out), doc, [f"# {name_a} (A) against {name_b} (B), paired by episode", "",
+                                f"A: `{pa}`  ", f"B: `{pb}`", "", table, "", verdict + ".", ""])
   print(f"A = {name_a} ({pa})\nB = {name_b} ({pb})\n\n{table}\n\n{verdict}", flush=True)
+  return doc
+
+
+def run_many(cfg: CompareConfig) -> dict[str, Any]:
+  """k >= 3 evals on the episodes all of them hold: each one's rate, and Cochran's Q."""
+  from mjx_octo.evaluation.stats import cochran_q
+  from mjx_octo.evaluation.tables import markdown_table
+
+  loaded = [load(e) for e in cfg.evals]
+  names = list(cfg.names or [name for _, _, name in loaded])
+  letters = [chr(ord("A") + i) if i < 26 else f"#{i + 1}" for i in range(len(loaded))]
+  p0, a0, _ = loaded[0]
+  keep = np.ones(a0["seed"].size, bool)  # A's episodes that every other eval holds
+  index = []
+  for pj, aj, _ in loaded[1:]:
+    ia, ib = pair(a0, aj, p0, pj, cfg.common_only)
+    at = np.full(a0["seed"].size, -1, np.int64)
+    at[ia] = ib
+    index.append(at)
+    keep &= at >= 0
+  ia = np.array([i for i in pair(a0, a0, p0, p0)[0] if keep[i]], np.int64)  # A's (seed, episode) order
+  if not ia.size:
+    raise SystemExit(f"train.compare: the {len(loaded)} evals share no (seed, episode)")
+  x = np.stack([a0["success"][ia]] + [aj["success"][at[ia]]
+                                      for (_, aj, _), at in zip(loaded[1:], index)], axis=1)
+  sizes = [int(aj["seed"].size) for _, aj, _ in loaded]
+  coverage = (f"compared on the {ia.size} episodes all hold ({', '.join(f'{l} has {n}' for l, n in zip(letters, sizes))})"
+              if ia.size < max(sizes) else "")
+  rows = []
+  for label, m in _episode_groups(a0, ia, cfg):
+    q, p = cochran_q(x[m]) if m.any() else (0.0, 1.0)
+    rows.append({"group": label, "episodes": int(m.sum()),
+                 "rates": x[m].mean(axis=0).tolist() if m.any() else [0.0] * len(loaded),
+                 "cochran_q": q, "p_value": p})
+  header = ["episodes", "n", *[f"{l}: {n}" for l, n in zip(letters, names)], "Cochran's Q", "p"]
+  table = markdown_table(header, [[r["group"], str(r["episodes"]),
+                                   *[f"{100 * v:.1f}%" for v in r["rates"]],
+                                   f"{r['cochran_q']:.2f}", fmt_p(r["p_value"])] for r in rows])
+  rates = np.array(rows[0]["rates"])
+  sd = float(np.std(rates, ddof=1))
+  noise = float(np.sqrt(rates.mean() * (1 - rates.mean()) / ia.size))
+  p = rows[0]["p_value"]
+  verdict = (f"the {len(loaded)} evals {'differ' if p < 0.05 else 'are not told apart'} "
+             f"(Cochran's Q = {rows[0]['cochran_q']:.2f}, p = {fmt_p(p)}"
+             f"{' < 0.05' if p < 0.05 else ''}): rates {', '.join(f'{100 * v:.1f}%' for v in rates)}, "
+             f"sd {100 * sd:.1f} points between them against {100 * noise:.1f} points of one "
+             f"eval's episode noise")
+  if coverage:
+    verdict += f"; {coverage}"
+  doc = {"evals": [{"name": n, "episodes": str(pj), "size": sz}
+                   for n, (pj, _, _), sz in zip(names, loaded, sizes)],
+         "rows": rows, "table": table, "verdict": verdict, "sd": sd, "binomial_sd": noise,
+         "distance_bins": list(cfg.distance_bins), "height_bins": list(cfg.height_bins),
+         "common_only": cfg.common_only, "episodes_compared": int(ia.size)}
+  legend = "\n".join(f"{l} = {n} ({pj})" for l, n, (pj, _, _) in zip(letters, names, loaded))
+  if cfg.out:
+    _write(Path(cfg.out), doc, [f"# {len(loaded)} evals on the same episodes: {', '.join(names)}",
+                                "", *(f"{l}: `{pj}`  " for l, (pj, _, _) in zip(letters, loaded)),
+                                "", table, "", verdict + ".", ""])
+  print(f"{legend}\n\n{table}\n\n{verdict}", flush=True)
   return doc
 
 
@@ -185,7 +257,13 @@ def evals_first(argv: Sequence[str]) -> list[str]:
   token as a value, so ``--names a b A B`` would leave no evals: move the arguments that are
   evals (a dir holding episodes.csv, or a .csv file) to the front, so flags may come before or
   after A and B."""
-  values = {"--out": 1, "--names": 2}  # tokens after these flags are theirs, whatever they name
+  def looks_like_eval(tok: str) -> bool:
+    path = Path(tok)
+    return not tok.startswith("-") and (
+        (path / "episodes.csv").is_file() or (path.suffix == ".csv" and path.is_file()))
+
+  # tokens after these flags are theirs, whatever they name: --names has one label per eval
+  values = {"--out": 1, "--names": max(2, sum(map(looks_like_eval, argv)))}
   evals, rest = [], []
   owed = 0
   for tok in argv:
@@ -194,9 +272,7 @@ def evals_first(argv: Sequence[str]) -> list[str]:
       owed -= 1
       continue
     owed = values.get(tok, 0)
-    path = Path(tok)
-    is_eval = (path / "episodes.csv").is_file() or (path.suffix == ".csv" and path.is_file())
-    (evals if is_eval and not tok.startswith("-") else rest).append(tok)
+    (evals if looks_like_eval(tok) else rest).append(tok)
   return evals + rest
 
 

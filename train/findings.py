@@ -46,7 +46,7 @@ from mjx_octo.config import ConfigError, cli, find_preset, to_dict, write_json
 
 SHIPPED_TEACHER = Path(__file__).resolve().parents[1] / "mjx_octo" / "pretrained" / "teacher_sac"
 STAGES = ("demos", "ft", "eval")
-VARIANT_KEYS = ("name", "note", *STAGES)
+VARIANT_KEYS = ("name", "note", "group", *STAGES)
 STAGE_FILE = "findings_stage.json"  # the args a finished stage ran with (reuse on rerun)
 # Set by this tool for every variant, or top-level fields of FindingsConfig: not overridable.
 RESERVED = {
@@ -214,7 +214,11 @@ def check_variants(variants: Sequence[Any], where: str,
       raise ConfigError(f"{at}: its directory name {slug!r} clashes with variant "
                         f"{slugs[slug]!r}; rename one")
     slugs[slug] = name
-    row = {"name": name, "slug": slug, "note": str(v.get("note", ""))}
+    group = v.get("group", "")
+    if not isinstance(group, str):
+      raise ConfigError(f"{at}: \"group\" must be a string (variants with the same group are "
+                        f"repeats of one recipe), got {type(group).__name__}")
+    row = {"name": name, "slug": slug, "note": str(v.get("note", "")), "group": group.strip()}
     for stage in STAGES:
       row[stage] = stage_overrides(stage, v.get(stage, {}), f"{at}: {stage}")
     out.append(row)
@@ -511,7 +515,8 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
       timings["eval_s"] = time.perf_counter() - t0
     summary = json.loads((eval_dir / "summary.json").read_text())
     rows.append({
-        "variant": v["name"], "slug": v["slug"], "note": v["note"], "overrides": {
+        "variant": v["name"], "slug": v["slug"], "note": v["note"], "group": v["group"],
+        "overrides": {
             s: v[s] for s in STAGES},
         "demos": {**facts, "dir": str(data_dir), "reused": reused, "settings": st["demos"]},
         "ft": {"dir": str(ft_dir), "final_loss": loss, "final_loss_step": loss_step,
@@ -651,6 +656,53 @@ def paired_notes(rows: list[dict[str, Any]]) -> str:
   return "Paired by episode: " + "; ".join(notes) + "."
 
 
+def spread_notes(rows: list[dict[str, Any]]) -> str:
+  """For each group of repeats (variants sharing a ``group``: one recipe, other training seeds),
+  their success on the episodes all of them ran, and Cochran's Q: do the runs differ by more
+  than their shared episodes' noise? Stored in the rows as ``spread``."""
+  import numpy as np
+
+  from mjx_octo.evaluation.stats import cochran_q, fmt_p
+  from train.compare import load, pair
+
+  groups: dict[str, list[dict[str, Any]]] = {}
+  for r in rows:
+    if r.get("group"):
+      groups.setdefault(r["group"], []).append(r)
+  notes = []
+  for name, runs in groups.items():
+    if len(runs) < 2:
+      continue
+    try:  # a note: never lose the finished run's report over it
+      loaded = [load(r["eval"]["dir"]) for r in runs]
+      p0, a0, _ = loaded[0]
+      keys0 = list(zip(a0["seed"].tolist(), a0["episode"].tolist()))
+      columns = [dict(zip(keys0, a0["success"].tolist()))]
+      for pr, ar, _ in loaded[1:]:
+        ia, ib = pair(a0, ar, p0, pr, common_only=True)  # refuses mismatched episodes
+        columns.append({keys0[i]: bool(ar["success"][j]) for i, j in zip(ia, ib)})
+    except SystemExit as e:
+      notes.append(f"group {name!r}: not compared ({e})")
+      continue
+    common = sorted(set.intersection(*(set(c) for c in columns)))
+    x = np.array([[c[k] for c in columns] for k in common], bool)
+    rates = x.mean(axis=0)
+    q, p = cochran_q(x)
+    sd = float(np.std(rates, ddof=1))
+    noise = float(np.sqrt(rates.mean() * (1 - rates.mean()) / len(common)))
+    spread = {"runs": [r["variant"] for r in runs], "episodes": len(common),
+              "rates": rates.tolist(), "mean": float(rates.mean()), "sd": sd,
+              "binomial_sd": noise, "cochran_q": q, "p_value": p}
+    for r in runs:
+      r["spread"] = {"group": name, **spread}
+    each = ", ".join(f"{100 * rt:.1f}%" for rt in rates)
+    notes.append(f"{name!r}, {len(runs)} runs: {each} on the {len(common)} episodes all ran "
+                 f"(mean {100 * rates.mean():.1f}%, sd {100 * sd:.1f} points between runs, "
+                 f"against {100 * noise:.1f} points of one run's eval noise; Cochran's Q = "
+                 f"{q:.2f}, p = {fmt_p(p)})")
+  return ("Repeats of one recipe: " + "; ".join(notes) + ".") if notes else ""
+
+
 def loss_notes(rows: Sequence[Mapping[str, Any]]) -> str:
   """The train-loss line, then the held-out-loss line when the finetunes logged one."""
   notes = [loss_note(rows)]
@@ -675,6 +727,7 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   command = "python -m train.findings " + shlex.join(argv)
   note = loss_notes(rows)
   paired = paired_notes(rows)
+  spread = spread_notes(rows)
   eps = rows[0]["eval"]
   scale = (f"{len(eps['seeds'])} seed(s) ({', '.join(map(str, eps['seeds']))}) x {eps['num_envs']} "
            f"episodes per variant, identical episodes for every variant; success pooled over seeds "
@@ -696,6 +749,8 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   md += [table, "", scale, ""]
   if paired:
     md += [paired, ""]
+  if spread:
+    md += [spread, ""]
   if note:
     md += [note, ""]
   if png is not None:
@@ -707,7 +762,7 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   doc = {"title": cfg.title, "expectation": cfg.expectation, "preset": cfg.preset,
          "command": command, "table": table, "columns": table_columns(rows), "rows": rows,
          "val_demos": val,
-         "loss_note": note, "paired_note": paired,
+         "loss_note": note, "paired_note": paired, "spread_note": spread,
          "plot": png.name if png else None, "config": to_dict(cfg),
          "teacher": teacher_dir(cfg), "device": device, "date": date, "wall_s": wall_s}
   write_json(out / "findings.json", doc)
@@ -716,6 +771,8 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   print(f"\n{cfg.title or 'Findings'}: {scale}\n")
   if paired:
     print(paired + "\n")
+  if spread:
+    print(spread + "\n")
   if note:
     print(note + "\n")
   print(table, flush=True)

@@ -146,8 +146,11 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
 
 
 def fmt_p(p: float) -> str:
-  """A p-value for tables: two significant digits; an underflowed 0.0 as "< 1e-300"."""
-  return "< 1e-300" if p < 1e-300 else f"{p:.2g}"
+  """A p-value for tables: two significant digits; an underflowed 0.0 as "< 1e-300"; one just
+  under 0.05 with three, so that it never reads "0.05" beside "< 0.05"."""
+  if p < 1e-300:
+    return "< 1e-300"
+  return f"{p:.3g}" if 0.0495 <= p < 0.05 else f"{p:.2g}"
 
 
 def paired_counts(success_a: Sequence[bool] | np.ndarray,
@@ -159,3 +162,24 @@ def paired_counts(success_a: Sequence[bool] | np.ndarray,
     raise ValueError(f"paired_counts: {a.size} and {b.size} episodes; pair them first")
   return PairedCounts(both=int((a & b).sum()), only_a=int((a & ~b).sum()),
                       only_b=int((~a & b).sum()), neither=int((~a & ~b).sum()))
+
+
+def cochran_q(success: Sequence[Sequence[bool]] | np.ndarray) -> tuple[float, float]:
+  """Cochran's Q on an (episodes, runs) success matrix: do k runs (e.g. training seeds of one
+  recipe) succeed equally often on the same episodes? McNemar's test for k > 2 (for k = 2,
+  Q = (only_a - only_b)^2 / (only_a + only_b)), with p from chi-square on k - 1 degrees of
+  freedom, a large-sample approximation. Episodes every run solved or every run failed carry
+  no evidence; with only those, Q = 0 and p = 1."""
+  from scipy.stats import chi2
+
+  x = np.asarray(success, dtype=bool)
+  if x.ndim != 2 or x.shape[1] < 2:
+    raise ValueError(f"cochran_q: expected an (episodes, runs >= 2) matrix, got shape {x.shape}")
+  x = x.astype(np.int64)
+  k = x.shape[1]
+  runs, episodes, total = x.sum(axis=0), x.sum(axis=1), int(x.sum())
+  denom = k * total - int((episodes ** 2).sum())
+  if denom == 0:
+    return 0.0, 1.0
+  q = (k - 1) * (k * int((runs ** 2).sum()) - total ** 2) / denom
+  return float(q), float(chi2.sf(q, k - 1))
