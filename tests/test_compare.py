@@ -126,7 +126,7 @@ def test_three_evals_get_cochrans_q_on_the_episodes_all_hold(tmp_path, capsys):
   import numpy as np
   runs = [[1, 1, 1, 1, 0, 0, 0, 0], [1, 1, 0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1, 0, 0]]
   a = write(tmp_path / "s0", records("s0", runs[0]))
-  b = write(tmp_path / "s1", records("s1", runs[1]))
+  b = write(tmp_path / "s1", records("s1", runs[1])[::-1])  # rows in another order
   c = write(tmp_path / "s2", records("s2", runs[2]) + records("s2", [1, 1], seeds=(2,)))
   doc = compare.main(["--names", "seed 0", "seed 1", "seed 2", a, b, c, "--common-only",
                       "--out", str(tmp_path / "cmp")])
@@ -147,3 +147,11 @@ def test_three_evals_get_cochrans_q_on_the_episodes_all_hold(tmp_path, capsys):
   # without --common-only an episode one eval lacks is an error, as for two
   with pytest.raises(SystemExit, match="missing from"):
     compare.main([a, b, c])
+  # flags first: --out's value is never an eval, and labels that name eval dirs stay labels
+  # while enough eval-like tokens are left for them
+  assert compare.evals_first(["--out", a, "--names", "x", "y", "z", a, b, c]) == [
+      a, b, c, "--out", a, "--names", "x", "y", "z"]
+  assert compare.evals_first(["--names", a, b, a, b]) == [a, b, "--names", a, b]
+  assert compare.evals_first(["--names", a, b, c, a, b, c]) == [a, b, c, "--names", a, b, c]
+  with pytest.raises(SystemExit, match=r"one label per eval \(3; got 2\)"):
+    compare.main(["--names", "x", "y", a, b, c, "--common-only"])

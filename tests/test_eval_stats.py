@@ -120,8 +120,8 @@ def test_mcnemar_exact_equals_scipys_binomial_test():
   # past the float range the exact value underflows to 0, shown as such, never as "0"
   assert mcnemar_exact(0, 1100) == 0.0 and fmt_p(mcnemar_exact(0, 1100)) == "< 1e-300"
   assert fmt_p(mcnemar_exact(45, 321)) == "1.7e-52"
-  assert (fmt_p(0.0498), fmt_p(0.05), fmt_p(0.051), fmt_p(0.0494)) == ("0.0498", "0.05", "0.051",
-                                                                      "0.049")
+  assert [fmt_p(p) for p in (0.0498, 0.04996, 0.05, 0.051, 0.0494)] == [
+      "0.0498", "< 0.05", "0.05", "0.051", "0.049"]
 
 
 def test_paired_counts():

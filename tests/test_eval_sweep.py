@@ -287,6 +287,11 @@ def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path, mon
   (code / "env.py").write_text("GAIN = 2.0\n")
   changed = partial.fingerprint(cfg, code_roots=[code])
   assert changed != fp_code and "the code changed" in partial._differences(fp_code, changed)
+  # train.eval hashes the three packages an episode runs through, wherever they are installed
+  from train.eval import _code_roots
+  roots = _code_roots()
+  assert sorted(r.name for r in roots) == ["mjx_octo", "render", "train"]
+  assert all((r / "__init__.py").is_file() for r in roots)
 
 
 def test_resume_of_a_training_curve_builds_only_what_it_runs(real_stack, tmp_path, monkeypatch,

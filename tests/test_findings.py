@@ -363,8 +363,8 @@ def test_spread_note_over_the_repeats_of_one_recipe(tmp_path):
   runs = [[1, 1, 1, 1, 0, 1, 0, 0], [1, 0, 1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1, 1, 0]]
   rows = [eval_dir("plain", [1, 0, 1, 0, 1, 0, 1, 0], ""),
           eval_dir("s0", runs[0], "300 demos"),
-          # run s1 holds one more episode (8) and lacks none: only the shared 8 count
-          eval_dir("s1", runs[1] + [1], "300 demos", episodes=range(9)),
+          # run s1 lists its episodes backwards and holds one more (8): only the shared 8 count
+          eval_dir("s1", (runs[1] + [1])[::-1], "300 demos", episodes=range(8, -1, -1)),
           eval_dir("s2", runs[2], "300 demos"),
           eval_dir("alone", [1] * 8, "1000 demos")]
   note = F.spread_notes(rows)
@@ -376,7 +376,15 @@ def test_spread_note_over_the_repeats_of_one_recipe(tmp_path):
   assert spread["runs"] == ["s0", "s1", "s2"] and spread["episodes"] == 8
   assert spread["p_value"] == pytest.approx(p) and "spread" not in rows[0]
   assert F.spread_notes(rows[:1]) == "" and F.spread_notes(rows[-1:]) == ""
-  # a run whose eval cannot be read is said in the note, never an exit
+  # two runs: the exact McNemar test on their discordant episodes (s0 only: 2, s1 only: 0)
+  pair_note = F.spread_notes(rows[1:3])
+  assert pair_note.endswith("exact McNemar p = 0.5)."), pair_note
+  assert rows[1]["spread"]["test"] == "exact McNemar"
+  # runs that share no episode, or an eval that cannot be read: said in the note, never an exit
+  apart = [eval_dir("e0", [1, 0], "g"), eval_dir("e1", [1], "g", episodes=[0]),
+           eval_dir("e2", [0], "g", episodes=[1])]  # each shares one with e0, none with all
+  assert F.spread_notes(apart) == ("Repeats of one recipe: group 'g': not compared (its runs "
+                                   "share no episode).")
   rows.append({"variant": "gone", "group": "300 demos", "eval": {"dir": str(tmp_path / "gone")}})
   assert "'300 demos': not compared (train.compare: " in F.spread_notes(rows)
 

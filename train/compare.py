@@ -211,7 +211,8 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
     keep &= at >= 0
   ia = np.array([i for i in pair(a0, a0, p0, p0)[0] if keep[i]], np.int64)  # A's (seed, episode) order
   if not ia.size:
-    raise SystemExit(f"train.compare: the {len(loaded)} evals share no (seed, episode)")
+    raise SystemExit(f"train.compare: {', '.join(str(pj) for pj, _, _ in loaded)} share no "
+                     "(seed, episode); evaluate them with the same --seeds and --num-envs")
   x = np.stack([a0["success"][ia]] + [aj["success"][at[ia]]
                                       for (_, aj, _), at in zip(loaded[1:], index)], axis=1)
   sizes = [int(aj["seed"].size) for _, aj, _ in loaded]
@@ -256,23 +257,29 @@ def evals_first(argv: Sequence[str]) -> list[str]:
   """tyro's variable-length flags (--names, --distance-bins, --height-bins) take every later
   token as a value, so ``--names a b A B`` would leave no evals: move the arguments that are
   evals (a dir holding episodes.csv, or a .csv file) to the front, so flags may come before or
-  after A and B."""
+  after them. ``--out``'s value is never an eval; ``--names`` takes a label that names an eval
+  dir only while enough eval-like tokens are left for its labels."""
   def looks_like_eval(tok: str) -> bool:
     path = Path(tok)
     return not tok.startswith("-") and (
         (path / "episodes.csv").is_file() or (path.suffix == ".csv" and path.is_file()))
 
-  # tokens after these flags are theirs, whatever they name: --names has one label per eval
-  values = {"--out": 1, "--names": max(2, sum(map(looks_like_eval, argv)))}
-  evals, rest = [], []
-  owed = 0
-  for tok in argv:
-    if owed and not tok.startswith("-"):
+  out_value = {i + 1 for i, tok in enumerate(argv) if tok == "--out"}
+  left = sum(looks_like_eval(t) for i, t in enumerate(argv) if i not in out_value)
+  evals, rest, labels, naming = [], [], 0, False
+  for i, tok in enumerate(argv):
+    if i in out_value:
       rest.append(tok)
-      owed -= 1
-      continue
-    owed = values.get(tok, 0)
-    (evals if looks_like_eval(tok) else rest).append(tok)
+    elif tok.startswith("-"):
+      naming, labels = tok == "--names", 0
+      rest.append(tok)
+    elif naming and (not looks_like_eval(tok) or labels + 1 <= left - 1):
+      left -= looks_like_eval(tok)  # a label, though it names an eval dir
+      labels += 1
+      rest.append(tok)
+    else:
+      naming = naming and not looks_like_eval(tok)
+      (evals if looks_like_eval(tok) else rest).append(tok)
   return evals + rest
 
 

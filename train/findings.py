@@ -658,11 +658,12 @@ def paired_notes(rows: list[dict[str, Any]]) -> str:
 
 def spread_notes(rows: list[dict[str, Any]]) -> str:
   """For each group of repeats (variants sharing a ``group``: one recipe, other training seeds),
-  their success on the episodes all of them ran, and Cochran's Q: do the runs differ by more
-  than their shared episodes' noise? Stored in the rows as ``spread``."""
+  their success on the episodes all of them ran, and whether the runs differ by more than their
+  shared episodes' noise: Cochran's Q, or for two runs the exact McNemar test. Stored in the
+  rows as ``spread``."""
   import numpy as np
 
-  from mjx_octo.evaluation.stats import cochran_q, fmt_p
+  from mjx_octo.evaluation.stats import cochran_q, fmt_p, mcnemar_exact, paired_counts
   from train.compare import load, pair
 
   groups: dict[str, list[dict[str, Any]]] = {}
@@ -685,21 +686,29 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
       notes.append(f"group {name!r}: not compared ({e})")
       continue
     common = sorted(set.intersection(*(set(c) for c in columns)))
+    if not common:
+      notes.append(f"group {name!r}: not compared (its runs share no episode)")
+      continue
     x = np.array([[c[k] for c in columns] for k in common], bool)
     rates = x.mean(axis=0)
     q, p = cochran_q(x)
+    if len(runs) == 2:  # small counts: the exact test, as train.compare A B gives
+      pc = paired_counts(x[:, 0], x[:, 1])
+      p = mcnemar_exact(pc.only_a, pc.only_b)
     sd = float(np.std(rates, ddof=1))
     noise = float(np.sqrt(rates.mean() * (1 - rates.mean()) / len(common)))
     spread = {"runs": [r["variant"] for r in runs], "episodes": len(common),
               "rates": rates.tolist(), "mean": float(rates.mean()), "sd": sd,
-              "binomial_sd": noise, "cochran_q": q, "p_value": p}
+              "binomial_sd": noise, "cochran_q": q, "p_value": p,
+              "test": "exact McNemar" if len(runs) == 2 else "Cochran's Q"}
     for r in runs:
       r["spread"] = {"group": name, **spread}
     each = ", ".join(f"{100 * rt:.1f}%" for rt in rates)
     notes.append(f"{name!r}, {len(runs)} runs: {each} on the {len(common)} episodes all ran "
                  f"(mean {100 * rates.mean():.1f}%, sd {100 * sd:.1f} points between runs, "
-                 f"against {100 * noise:.1f} points of one run's eval noise; Cochran's Q = "
-                 f"{q:.2f}, p = {fmt_p(p)})")
+                 f"against {100 * noise:.1f} points of one run's eval noise; "
+                 + (f"exact McNemar p = {fmt_p(p)})" if len(runs) == 2 else
+                    f"Cochran's Q = {q:.2f}, p = {fmt_p(p)})"))
   return ("Repeats of one recipe: " + "; ".join(notes) + ".") if notes else ""
 
 

@@ -146,11 +146,14 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
 
 
 def fmt_p(p: float) -> str:
-  """A p-value for tables: two significant digits; an underflowed 0.0 as "< 1e-300"; one just
-  under 0.05 with three, so that it never reads "0.05" beside "< 0.05"."""
+  """A p-value for tables: two significant digits; an underflowed 0.0 as "< 1e-300". A p below
+  0.05 never prints as "0.05": it gets a third digit, or reads "< 0.05"."""
   if p < 1e-300:
     return "< 1e-300"
-  return f"{p:.3g}" if 0.0495 <= p < 0.05 else f"{p:.2g}"
+  for text in (f"{p:.2g}", f"{p:.3g}"):
+    if p >= 0.05 or float(text) < 0.05:
+      return text
+  return "< 0.05"
 
 
 def paired_counts(success_a: Sequence[bool] | np.ndarray,
