@@ -209,15 +209,16 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
     at[ia] = ib
     index.append(at)
     keep &= at >= 0
-  ia = np.array([i for i in pair(a0, a0, p0, p0)[0] if keep[i]], np.int64)  # A's (seed, episode) order
+  order = pair(a0, a0, p0, p0)[0]  # A's episodes in (seed, episode) order
+  ia = order[keep[order]]
   if not ia.size:
     raise SystemExit(f"train.compare: {', '.join(str(pj) for pj, _, _ in loaded)} share no "
                      "(seed, episode); evaluate them with the same --seeds and --num-envs")
   x = np.stack([a0["success"][ia]] + [aj["success"][at[ia]]
                                       for (_, aj, _), at in zip(loaded[1:], index)], axis=1)
   sizes = [int(aj["seed"].size) for _, aj, _ in loaded]
-  coverage = (f"compared on the {ia.size} episodes all hold ({', '.join(f'{l} has {n}' for l, n in zip(letters, sizes))})"
-              if ia.size < max(sizes) else "")
+  held = ", ".join(f"{letter} has {n}" for letter, n in zip(letters, sizes))
+  coverage = f"compared on the {ia.size} episodes all hold ({held})" if ia.size < max(sizes) else ""
   rows = []
   for label, m in _episode_groups(a0, ia, cfg):
     q, p = cochran_q(x[m]) if m.any() else (0.0, 1.0)
