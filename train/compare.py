@@ -192,30 +192,39 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
   return doc
 
 
+def shared_successes(loaded: Sequence[tuple[Path, dict[str, np.ndarray], str]],
+                     common_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+  """The first eval's indices of the episodes every eval holds, in (seed, episode) order, and
+  the (episodes, evals) success matrix over them; ``pair`` refuses mismatched episodes."""
+  p0, a0, _ = loaded[0]
+  keep = np.ones(a0["seed"].size, bool)
+  index = []
+  for pj, aj, _ in loaded[1:]:
+    ia, ib = pair(a0, aj, p0, pj, common_only)
+    at = np.full(a0["seed"].size, -1, np.int64)
+    at[ia] = ib
+    index.append(at)
+    keep &= at >= 0
+  order = pair(a0, a0, p0, p0)[0]
+  ia = order[keep[order]]
+  x = np.stack([a0["success"][ia]] + [aj["success"][at[ia]]
+                                      for (_, aj, _), at in zip(loaded[1:], index)], axis=1)
+  return ia, x
+
+
 def run_many(cfg: CompareConfig) -> dict[str, Any]:
   """k >= 3 evals on the episodes all of them hold: each one's rate, and Cochran's Q."""
-  from mjx_octo.evaluation.stats import cochran_q
+  from mjx_octo.evaluation.stats import cochran_q, rate_spread
   from mjx_octo.evaluation.tables import markdown_table
 
   loaded = [load(e) for e in cfg.evals]
   names = list(cfg.names or [name for _, _, name in loaded])
   letters = [chr(ord("A") + i) if i < 26 else f"#{i + 1}" for i in range(len(loaded))]
-  p0, a0, _ = loaded[0]
-  keep = np.ones(a0["seed"].size, bool)  # A's episodes that every other eval holds
-  index = []
-  for pj, aj, _ in loaded[1:]:
-    ia, ib = pair(a0, aj, p0, pj, cfg.common_only)
-    at = np.full(a0["seed"].size, -1, np.int64)
-    at[ia] = ib
-    index.append(at)
-    keep &= at >= 0
-  order = pair(a0, a0, p0, p0)[0]  # A's episodes in (seed, episode) order
-  ia = order[keep[order]]
+  a0 = loaded[0][1]
+  ia, x = shared_successes(loaded, cfg.common_only)
   if not ia.size:
     raise SystemExit(f"train.compare: {', '.join(str(pj) for pj, _, _ in loaded)} share no "
                      "(seed, episode); evaluate them with the same --seeds and --num-envs")
-  x = np.stack([a0["success"][ia]] + [aj["success"][at[ia]]
-                                      for (_, aj, _), at in zip(loaded[1:], index)], axis=1)
   sizes = [int(aj["seed"].size) for _, aj, _ in loaded]
   held = ", ".join(f"{letter} has {n}" for letter, n in zip(letters, sizes))
   coverage = f"compared on the {ia.size} episodes all hold ({held})" if ia.size < max(sizes) else ""
@@ -229,9 +238,7 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
   table = markdown_table(header, [[r["group"], str(r["episodes"]),
                                    *[f"{100 * v:.1f}%" for v in r["rates"]],
                                    f"{r['cochran_q']:.2f}", fmt_p(r["p_value"])] for r in rows])
-  rates = np.array(rows[0]["rates"])
-  sd = float(np.std(rates, ddof=1))
-  noise = float(np.sqrt(rates.mean() * (1 - rates.mean()) / ia.size))
+  rates, sd, noise = rate_spread(x)
   p = rows[0]["p_value"]
   verdict = (f"the {len(loaded)} evals {'differ' if p < 0.05 else 'are not told apart'} "
              f"(Cochran's Q = {rows[0]['cochran_q']:.2f}, p = {fmt_p(p)}"

@@ -104,6 +104,23 @@ def _code_roots() -> list[Path]:
   return roots
 
 
+def _open_renderer(cfg: EvalConfig, policy: Any, needs_images: bool) -> Any:
+  """The batch renderer in the look the policy trained on, unless --shadows shifts it."""
+  from render.batch_renderer import BatchRenderer
+  trained_look = dict(getattr(policy, "render_kwargs", None) or {})
+  look = {**trained_look, **({} if cfg.shadows is None else {"shadows": cfg.shadows})}
+  renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
+                           readback=cfg.render_readback, **look)
+  if look != trained_look and needs_images:
+    print(f"[eval] --shadows {cfg.shadows}: rendering {renderer.look}, not the training "
+          f"frames' look {trained_look or '(renderer defaults)'}: a deliberate visual shift",
+          flush=True)
+  elif trained_look:
+    print(f"[eval] rendering as the training frames were: {renderer.look} "
+          "(offsamples None = the model's MSAA)", flush=True)
+  return renderer
+
+
 def _device_desc() -> dict[str, Any]:
   import jax
   d = jax.devices()[0]
@@ -215,18 +232,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
                            "(Octo policies only)")
         needs_images = bool(policy.needs_images)
         if renderer is None and (needs_images or (last and cfg.video_episodes > 0)):
-          from render.batch_renderer import BatchRenderer
-          trained_look = dict(getattr(policy, "render_kwargs", None) or {})
-          look = {**trained_look, **({} if cfg.shadows is None else {"shadows": cfg.shadows})}
-          renderer = BatchRenderer(num_workers=cfg.num_render_workers, backend=cfg.gl_backend,
-                                   readback=cfg.render_readback, **look)
-          if look != trained_look and needs_images:
-            print(f"[eval] --shadows {cfg.shadows}: rendering {renderer.look}, not the training "
-                  f"frames' look {trained_look or '(renderer defaults)'}: a deliberate visual shift",
-                  flush=True)
-          elif trained_look:
-            print(f"[eval] rendering as the training frames were: {renderer.look} "
-                  "(offsamples None = the model's MSAA)", flush=True)
+          renderer = _open_renderer(cfg, policy, needs_images)
         tag = f" checkpoint step {c['step']}" if c["step"] is not None else ""
         print(f"[eval] {cfg.name or policy.name}{tag}: {len(seeds)} seed(s) x {cfg.num_envs} "
               f"envs, cap {cfg.max_steps} steps", flush=True)

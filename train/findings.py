@@ -661,10 +661,8 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
   their success on the episodes all of them ran, and whether the runs differ by more than their
   shared episodes' noise: Cochran's Q, or for two runs the exact McNemar test. Stored in the
   rows as ``spread``."""
-  import numpy as np
-
-  from mjx_octo.evaluation.stats import cochran_q, fmt_p, mcnemar_exact, paired_counts
-  from train.compare import load, pair
+  from mjx_octo.evaluation.stats import cochran_q, fmt_p, mcnemar_exact, paired_counts, rate_spread
+  from train.compare import load, shared_successes
 
   groups: dict[str, list[dict[str, Any]]] = {}
   for r in rows:
@@ -675,36 +673,26 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
     if len(runs) < 2:
       continue
     try:  # a note: never lose the finished run's report over it
-      loaded = [load(r["eval"]["dir"]) for r in runs]
-      p0, a0, _ = loaded[0]
-      keys0 = list(zip(a0["seed"].tolist(), a0["episode"].tolist()))
-      columns = [dict(zip(keys0, a0["success"].tolist()))]
-      for pr, ar, _ in loaded[1:]:
-        ia, ib = pair(a0, ar, p0, pr, common_only=True)  # refuses mismatched episodes
-        columns.append({keys0[i]: bool(ar["success"][j]) for i, j in zip(ia, ib)})
+      _, x = shared_successes([load(r["eval"]["dir"]) for r in runs], common_only=True)
     except SystemExit as e:
       notes.append(f"group {name!r}: not compared ({e})")
       continue
-    common = sorted(set.intersection(*(set(c) for c in columns)))
-    if not common:
+    if not len(x):
       notes.append(f"group {name!r}: not compared (its runs share no episode)")
       continue
-    x = np.array([[c[k] for c in columns] for k in common], bool)
-    rates = x.mean(axis=0)
     q, p = cochran_q(x)
     if len(runs) == 2:  # small counts: the exact test, as train.compare A B gives
       pc = paired_counts(x[:, 0], x[:, 1])
       p = mcnemar_exact(pc.only_a, pc.only_b)
-    sd = float(np.std(rates, ddof=1))
-    noise = float(np.sqrt(rates.mean() * (1 - rates.mean()) / len(common)))
-    spread = {"runs": [r["variant"] for r in runs], "episodes": len(common),
+    rates, sd, noise = rate_spread(x)
+    spread = {"runs": [r["variant"] for r in runs], "episodes": len(x),
               "rates": rates.tolist(), "mean": float(rates.mean()), "sd": sd,
               "binomial_sd": noise, "cochran_q": q, "p_value": p,
               "test": "exact McNemar" if len(runs) == 2 else "Cochran's Q"}
     for r in runs:
       r["spread"] = {"group": name, **spread}
     each = ", ".join(f"{100 * rt:.1f}%" for rt in rates)
-    notes.append(f"{name!r}, {len(runs)} runs: {each} on the {len(common)} episodes all ran "
+    notes.append(f"{name!r}, {len(runs)} runs: {each} on the {len(x)} episodes all ran "
                  f"(mean {100 * rates.mean():.1f}%, sd {100 * sd:.1f} points between runs, "
                  f"against {100 * noise:.1f} points of one run's eval noise; "
                  + (f"exact McNemar p = {fmt_p(p)})" if len(runs) == 2 else

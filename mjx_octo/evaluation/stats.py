@@ -186,3 +186,13 @@ def cochran_q(success: Sequence[Sequence[bool]] | np.ndarray) -> tuple[float, fl
     return 0.0, 1.0
   q = (k - 1) * (k * int((runs ** 2).sum()) - total ** 2) / denom
   return float(q), float(chi2.sf(q, k - 1))
+
+
+def rate_spread(success: Sequence[Sequence[bool]] | np.ndarray) -> tuple[np.ndarray, float, float]:
+  """Each run's rate over an (episodes, runs) success matrix, the sd of those rates between runs
+  (ddof 1), and one run's binomial sd at their mean rate: how far the runs differ beside what
+  the episodes alone would give."""
+  x = np.asarray(success, dtype=bool)
+  rates = x.mean(axis=0)
+  mean = float(rates.mean())
+  return rates, float(np.std(rates, ddof=1)), float(np.sqrt(mean * (1 - mean) / x.shape[0]))
