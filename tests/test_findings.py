@@ -317,19 +317,26 @@ def test_stage_reuse_marker(tmp_path):
     F._stage_done(stage, ["--a", "2"], "export")
 
 
+def _eval_csv(d, policy, successes, episodes, seed):
+  """An eval dir holding only episodes.csv; targets depend on the episode number alone."""
+  from mjx_octo.evaluation import episodes as ep_io
+  d.mkdir()
+  ep_io.write_csv(d / "episodes.csv", [
+      ep_io.EpisodeRecord(policy=policy, seed=seed, episode=e, success=bool(s), steps=9,
+                          start_distance=0.2, final_distance=0.1, min_distance=0.1,
+                          target=(0.3, 0.01 * e, 0.5), init_qpos=(0.0,) * 7)
+      for e, s in zip(episodes, successes)])
+  return str(d)
+
+
 def test_paired_note_against_the_first_variant(tmp_path):
   """Later variants are paired with the first by (seed, episode), whatever the row order."""
-  from mjx_octo.evaluation import episodes as ep_io
 
   def eval_dir(name, successes, reverse):
-    d = tmp_path / name
-    d.mkdir()
-    recs = [ep_io.EpisodeRecord(policy=name, seed=0, episode=i, success=bool(s), steps=9,
-                                start_distance=0.2, final_distance=0.1, min_distance=0.1,
-                                target=(0.3, 0.01 * i, 0.5), init_qpos=(0.0,) * 7)
-            for i, s in enumerate(successes)]
-    ep_io.write_csv(d / "episodes.csv", recs[::-1] if reverse else recs)
-    return {"variant": name, "eval": {"dir": str(d)}}
+    episodes = range(len(successes))
+    d = _eval_csv(tmp_path / name, name, successes[::-1] if reverse else successes,
+                  episodes[::-1] if reverse else episodes, seed=0)
+    return {"variant": name, "eval": {"dir": d}}
 
   rows = [eval_dir("both", [1, 1, 1, 0, 0], False), eval_dir("overhead", [1, 0, 0, 0, 1], True)]
   note = F.paired_notes(rows)
@@ -346,19 +353,12 @@ def test_paired_note_against_the_first_variant(tmp_path):
 def test_spread_note_over_the_repeats_of_one_recipe(tmp_path):
   """Variants sharing a "group" are compared on the episodes all of them ran (Cochran's Q);
   ungrouped variants and a group of one are left out."""
-  from mjx_octo.evaluation import episodes as ep_io
   from mjx_octo.evaluation.stats import cochran_q
 
   def eval_dir(name, successes, group, episodes=None):
-    d = tmp_path / name
-    d.mkdir()
     episodes = range(len(successes)) if episodes is None else episodes
-    recs = [ep_io.EpisodeRecord(policy=name, seed=1, episode=e, success=bool(s), steps=9,
-                                start_distance=0.2, final_distance=0.1, min_distance=0.1,
-                                target=(0.3, 0.01 * e, 0.5), init_qpos=(0.0,) * 7)
-            for e, s in zip(episodes, successes)]
-    ep_io.write_csv(d / "episodes.csv", recs)
-    return {"variant": name, "group": group, "eval": {"dir": str(d)}}
+    d = _eval_csv(tmp_path / name, name, successes, episodes, seed=1)
+    return {"variant": name, "group": group, "eval": {"dir": d}}
 
   runs = [[1, 1, 1, 1, 0, 1, 0, 0], [1, 0, 1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1, 1, 0]]
   rows = [eval_dir("plain", [1, 0, 1, 0, 1, 0, 1, 0], ""),
