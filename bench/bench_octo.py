@@ -751,6 +751,7 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
           "flax_version": _version("flax"), "optax_version": _version("optax"),
           "python": platform.python_version(), "host": platform.node(),
           "peak_tflops": args.peak_tflops, "args": dict(vars(args)),
+          "xla_flags": os.environ.get("XLA_FLAGS", ""),  # flag sweeps differ only here
           "anchor_official_octo_base_rtx4090_ms": ANCHOR_4090_MS,
           "goal_h100_latency_ms": GOAL_H100_MS,
           "notes": ["language as precomputed T5 embeddings: T5 is neither timed nor loaded",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -10,8 +11,13 @@ from bench_scripts import load_bench
 
 
 @pytest.mark.slow
-def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture,
+                          monkeypatch: pytest.MonkeyPatch) -> None:
   bench = load_bench("bench_octo")
+  # a valid flag that changes nothing on this CPU, for the JSON to record
+  flags = " ".join(filter(None, [os.environ.get("XLA_FLAGS", ""),
+                                 "--xla_force_host_platform_device_count=1"]))
+  monkeypatch.setenv("XLA_FLAGS", flags)
   out = tmp_path / "octo_quick.json"
   result = bench.main(["--quick", "--out", str(out), "--profile-dir", str(tmp_path / "prof"),
                        "--profile-steps", "2"])
@@ -23,6 +29,7 @@ def test_bench_octo_quick(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
   for key in ("device_kind", "platform", "jax_version", "peak_tflops", "total_s"):
     assert meta[key], key
   assert meta["peak_tflops"] == pytest.approx(989.0)
+  assert meta["xla_flags"] == flags  # what a flag sweep varies between its rows
   info = data["presets"]["octo_tiny"]
   assert info["params"] > 0 and info["tokens"] == 690
   flops = info["flops"]

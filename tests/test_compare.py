@@ -61,7 +61,10 @@ def test_counts_per_seed_and_distance_bin(tmp_path, capsys):
   saved = json.loads((tmp_path / "cmp" / "compare.json").read_text())
   assert saved["table"] == doc["table"]
   assert doc["table"] in (tmp_path / "cmp" / "compare.md").read_text()
-  assert capsys.readouterr().out.rstrip().endswith(doc["verdict"])
+  # the verdict, then what it cannot say: two checkpoints are not two recipes
+  out = capsys.readouterr().out.rstrip().splitlines()
+  assert out[-2] == doc["verdict"] and out[-1] == doc["scope"] == compare.CHECKPOINTS_NOT_RECIPES
+  assert "training seed" in doc["scope"] and doc["scope"] in (tmp_path / "cmp" / "compare.md").read_text()
 
 
 def test_a_clear_difference_is_called_one(tmp_path):

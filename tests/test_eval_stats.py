@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mjx_octo.evaluation import tables
-from mjx_octo.evaluation.stats import (cochran_q, fmt_p, mcnemar_exact, paired_counts,
+from mjx_octo.evaluation.stats import (cochran_q, fmt_p, mcnemar_exact, p_equals, paired_counts,
                                       pooled_stats, success_stats, wilson_interval)
 
 # (successes, n) -> Wilson 95% interval (z = 1.96), as quoted in the literature
@@ -122,6 +122,11 @@ def test_mcnemar_exact_equals_scipys_binomial_test():
   assert fmt_p(mcnemar_exact(45, 321)) == "1.7e-52"
   assert [fmt_p(p) for p in (0.0498, 0.04996, 0.05, 0.051, 0.0494)] == [
       "0.0498", "< 0.05", "0.05", "0.051", "0.049"]
+  # prose: a bound reads "p < ...", never "p = < 0.05", and a verdict adds no second "< 0.05"
+  from train.compare import below_alpha
+  assert [p_equals(p) for p in (0.04996, 0.0, 0.013, 0.21)] == [
+      "p < 0.05", "p < 1e-300", "p = 0.013", "p = 0.21"]
+  assert [below_alpha(p_equals(p)) for p in (0.04996, 0.0, 0.013)] == ["", "", " < 0.05"]
 
 
 def test_paired_counts():

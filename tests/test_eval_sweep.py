@@ -292,6 +292,31 @@ def test_partial_fingerprint_follows_settings_and_checkpoint_files(tmp_path, mon
   roots = _code_roots()
   assert sorted(r.name for r in roots) == ["mjx_octo", "render", "train"]
   assert all((r / "__init__.py").is_file() for r in roots)
+  # and a --policy-module outside them: a module file by its own content
+  (tmp_path / "mods").mkdir()
+  (tmp_path / "mods" / "my_policy_loader.py").write_text("SCALE = 1\n")
+  monkeypatch.syspath_prepend(str(tmp_path / "mods"))
+  extra = _code_roots(("my_policy_loader",))
+  assert extra[:3] == roots and extra[3] == tmp_path / "mods" / "my_policy_loader.py"
+  before = partial.code_digest(extra)
+  (tmp_path / "mods" / "my_policy_loader.py").write_text("SCALE = 2\n")
+  assert partial.code_digest(extra) != before
+  # ... and train.eval hands them to the fingerprint it checks a resume against
+  import train.eval as ev
+  seen = []
+
+  class Stop(Exception):
+    pass
+
+  def fingerprint(config, out=None, code_roots=()):
+    seen.append(list(code_roots))
+    raise Stop
+
+  monkeypatch.setattr(partial, "fingerprint", fingerprint)
+  with pytest.raises(Stop):
+    ev.main(["--policy", "teacher", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "e"),
+             "--policy-module", "my_policy_loader"])
+  assert seen == [extra]
 
 
 def test_resume_of_a_training_curve_builds_only_what_it_runs(real_stack, tmp_path, monkeypatch,

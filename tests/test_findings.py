@@ -13,13 +13,14 @@ import pytest
 
 from mjx_octo.config import ConfigError, cli
 from mjx_octo.finetune.config import FinetuneConfig
+from train import compare
 from train import findings as F
 from train.collect_demos import CollectDemosConfig
 from train.eval import EvalConfig
 
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
-           "finding_proprio", "finding_train_seed", "finding_cpu_smoke")
+           "finding_proprio", "finding_train_seed", "finding_recipe", "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -178,11 +179,24 @@ def test_shipped_presets_plan(name):
     assert len({s["demos_dir"] for s in steps}) == 3
     assert [s["demos_args"][s["demos_args"].index("--action-noise") + 1]
             if "--action-noise" in s["demos_args"] else "0.0" for s in steps] == ["0.0", "0.3", "1.0"]
-  if name == "finding_train_seed":  # two datasets, three training seeds each, grouped
-    assert len({s["demos_dir"] for s in steps}) == 2
-    assert [(s["demos"]["num_episodes"], s["variant"]["group"],
-             s["ft_args"][s["ft_args"].index("--seed") + 1]) for s in steps] == [
-        (n, f"{n} demos", str(seed)) for n in (300, 1000) for seed in (0, 1, 2)]
+  if name == "finding_train_seed":  # three datasets, three training seeds each, grouped
+    assert len({s["demos_dir"] for s in steps}) == 3
+    assert [(s["variant"]["group"], s["ft_args"][s["ft_args"].index("--seed") + 1])
+            for s in steps] == [(g, str(seed)) for g in ("300 demos", "1000 demos", "300 DART demos")
+                                for seed in (0, 1, 2)]
+    noise = [s["demos_args"][s["demos_args"].index("--action-noise") + 1]
+             if "--action-noise" in s["demos_args"] else None for s in steps]
+    assert [s["demos"]["num_episodes"] for s in steps] == [300] * 3 + [1000] * 3 + [300] * 3
+    assert noise == [None] * 6 + ["1.0"] * 3
+  if name == "finding_recipe":  # one dataset; the seed's optimiser and Octo's, 3 seeds each
+    assert len({s["demos_dir"] for s in steps}) == 1
+    optims = [cli(FinetuneConfig, s["ft_args"]).optim for s in steps]
+    want = {"seed's recipe": cli(FinetuneConfig, ["--preset", "ft_default"]).optim,
+            "Octo's recipe": cli(FinetuneConfig, ["--preset", "ft_octo_recipe"]).optim}
+    assert [(s["variant"]["group"], s["ft_args"][s["ft_args"].index("--seed") + 1])
+            for s in steps] == [(g, str(seed)) for g in want for seed in (0, 1, 2)]
+    assert optims == [want[s["variant"]["group"]] for s in steps]
+    assert optims[0] != optims[3] and optims[3].clip_grad_norm == 1.0
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [s["ft_args"][s["ft_args"].index("--proprio") + 1] for s in steps] == ["none", "qpos"]
@@ -341,13 +355,17 @@ def test_paired_note_against_the_first_variant(tmp_path):
   rows = [eval_dir("both", [1, 1, 1, 0, 0], False), eval_dir("overhead", [1, 0, 0, 0, 1], True)]
   note = F.paired_notes(rows)
   assert note == ("Paired by episode: 1 episodes succeed only with 'overhead' and 2 only with "
-                  "'both' (1 both, 1 neither; exact McNemar p = 1)."), note
+                  "'both' (1 both, 1 neither; exact McNemar p = 1). "
+                  + compare.CHECKPOINTS_NOT_RECIPES), note
   assert rows[1]["paired_vs_first"]["only_a"] == 2 and "paired_vs_first" not in rows[0]
   assert F.paired_notes(rows[:1]) == ""
   # a pairing that fails is said in the note, never an exit that loses the finished run's report
   rows.append({"variant": "gone", "eval": {"dir": str(tmp_path / "gone")}})
   note = F.paired_notes(rows)
   assert "'gone' not paired with 'both' (train.compare: " in note and "no episodes.csv" in note
+  # with no pair made, there is no p for the checkpoints-not-recipes line to speak of
+  alone = F.paired_notes([rows[0], rows[2]])
+  assert "not paired" in alone and compare.CHECKPOINTS_NOT_RECIPES not in alone
 
 
 def test_spread_note_over_the_repeats_of_one_recipe(tmp_path):

@@ -23,7 +23,7 @@ import numpy as np
 import tyro
 
 from mjx_octo.config import cli, write_json
-from mjx_octo.evaluation.stats import fmt_p
+from mjx_octo.evaluation.stats import fmt_p, p_equals
 
 POSITION_TOL = 1e-5  # metres / radians: CSV floats of one episode, written by two runs
 
@@ -38,6 +38,19 @@ class CompareConfig:
   # compare on the episodes both hold (seeds 0-2 of a 0-3 sweep); off: any unmatched one is an error
   common_only: bool = False
   out: str | None = None  # write compare.json and compare.md here; None: print only
+
+
+# Two evals' p counts their episodes only. At 1000 demos three training seeds of one recipe gave
+# 41.4%, 62.2% and 73.4% (docs/RESULTS.md), so one run a side says little about the recipes.
+CHECKPOINTS_NOT_RECIPES = (
+    "The p counts eval episodes only: it tests these two checkpoints, not their recipes, whose "
+    "runs can differ by more with the training seed alone; to compare recipes, train each with "
+    "several seeds and set their means against their spread (a findings group).")
+
+
+def below_alpha(p_text: str) -> str:
+  """The " < 0.05" a verdict adds to its p, unless the p is already a bound ("p < 1e-300")."""
+  return "" if p_text.startswith("p <") else " < 0.05"
 
 
 def episodes_path(arg: str) -> Path:
@@ -173,22 +186,26 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
             "neither", "McNemar p"]
   table = markdown_table(header, [_row(label, c) for label, c in rows])
   total = rows[0][1]
-  verdict = (f"A and B differ (p = {fmt_p(total.p_value)} < 0.05): {total.only_a} episodes "
+  p_text = p_equals(total.p_value)
+  verdict = (f"A and B differ ({p_text}{below_alpha(p_text)}): {total.only_a} episodes "
              f"succeed only with A, {total.only_b} only with B" if total.p_value < 0.05 else
-             f"not told apart (p = {fmt_p(total.p_value)}): {total.only_a} episodes succeed only "
+             f"not told apart ({p_text}): {total.only_a} episodes succeed only "
              f"with A, {total.only_b} only with B")
   if coverage:
     verdict += f"; {coverage}"
   doc = {"a": {"name": name_a, "episodes": str(pa)}, "b": {"name": name_b, "episodes": str(pb)},
          "rows": [{"group": label, **c.to_dict()} for label, c in rows], "table": table,
-         "verdict": verdict, "distance_bins": list(cfg.distance_bins),
+         "verdict": verdict, "scope": CHECKPOINTS_NOT_RECIPES,
+         "distance_bins": list(cfg.distance_bins),
          "height_bins": list(cfg.height_bins),
          "common_only": cfg.common_only, "episodes_a": int(a["seed"].size),
          "episodes_b": int(b["seed"].size), "episodes_compared": int(ia.size)}
   if cfg.out:
     _write(Path(cfg.out), doc, [f"# {name_a} (A) against {name_b} (B), paired by episode", "",
-                                f"A: `{pa}`  ", f"B: `{pb}`", "", table, "", verdict + ".", ""])
-  print(f"A = {name_a} ({pa})\nB = {name_b} ({pb})\n\n{table}\n\n{verdict}", flush=True)
+                                f"A: `{pa}`  ", f"B: `{pb}`", "", table, "", verdict + ".", "",
+                                CHECKPOINTS_NOT_RECIPES, ""])
+  print(f"A = {name_a} ({pa})\nB = {name_b} ({pb})\n\n{table}\n\n{verdict}\n"
+        f"{CHECKPOINTS_NOT_RECIPES}", flush=True)
   return doc
 
 
@@ -240,9 +257,10 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
                                    f"{r['cochran_q']:.2f}", fmt_p(r["p_value"])] for r in rows])
   rates, sd, noise = rate_spread(x)
   p = rows[0]["p_value"]
+  p_text = p_equals(p) + (below_alpha(p_equals(p)) if p < 0.05 else "")
+  each = ", ".join(f"{100 * v:.1f}%" for v in rates)
   verdict = (f"the {len(loaded)} evals {'differ' if p < 0.05 else 'are not told apart'} "
-             f"(Cochran's Q = {rows[0]['cochran_q']:.2f}, p = {fmt_p(p)}"
-             f"{' < 0.05' if p < 0.05 else ''}): rates {', '.join(f'{100 * v:.1f}%' for v in rates)}, "
+             f"(Cochran's Q = {rows[0]['cochran_q']:.2f}, {p_text}): rates {each}, "
              f"sd {100 * sd:.1f} points between them against {100 * noise:.1f} points of one "
              f"eval's episode noise")
   if coverage:

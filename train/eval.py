@@ -95,12 +95,18 @@ def _nearest_loss(losses: dict[int, float], step: int) -> float | None:
   return losses[max(le)] if le else None
 
 
-def _code_roots() -> list[Path]:
-  """The packages an episode runs through, for --resume's fingerprint."""
+def _code_roots(policy_modules: Sequence[str] = ()) -> list[Path]:
+  """The packages an episode runs through, and any --policy-module's own files, for --resume's
+  fingerprint."""
   roots = []
-  for name in ("mjx_octo", "render", "train"):
+  for name in ("mjx_octo", "render", "train", *policy_modules):
     spec = importlib.util.find_spec(name)
-    roots += [Path(p) for p in (spec.submodule_search_locations or [])] if spec else []
+    if spec is None:
+      continue
+    if spec.submodule_search_locations:  # a package: all of it
+      roots += [Path(p) for p in spec.submodule_search_locations]
+    elif spec.origin and Path(spec.origin).is_file():  # a module: its file
+      roots.append(Path(spec.origin))
   return roots
 
 
@@ -194,7 +200,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   options = dict(deterministic=cfg.deterministic, actions_per_chunk=cfg.actions_per_chunk,
                  sampler=cfg.sampler, num_samples=cfg.num_samples,
                  ensemble=cfg.ensemble_exp_weight if cfg.ensemble else None, seed=seeds[0])
-  fp = partial.fingerprint(to_dict(cfg), out, code_roots=_code_roots())
+  fp = partial.fingerprint(to_dict(cfg), out, code_roots=_code_roots(cfg.policy_module))
   if not cfg.resume:
     partial.clear(out)  # so a later --resume never takes a seed from before this run
   reused: list[dict[str, Any]] = []

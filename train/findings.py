@@ -630,8 +630,8 @@ def loss_note(rows: Sequence[Mapping[str, Any]], key: str = "final_loss",
 def paired_notes(rows: list[dict[str, Any]]) -> str:
   """Each later variant against the first, episode by episode (the evals share their episodes),
   with the exact McNemar p; stored in the rows as ``paired_vs_first``."""
-  from mjx_octo.evaluation.stats import fmt_p, paired_counts
-  from train.compare import load, pair
+  from mjx_octo.evaluation.stats import p_equals, paired_counts
+  from train.compare import CHECKPOINTS_NOT_RECIPES, load, pair
 
   if len(rows) < 2:
     return ""
@@ -652,8 +652,10 @@ def paired_notes(rows: list[dict[str, Any]]) -> str:
     r["paired_vs_first"] = {"against": first["variant"], **c.to_dict()}
     notes.append(f"{c.only_b} episodes succeed only with {r['variant']!r} and {c.only_a} only "
                  f"with {first['variant']!r} ({c.both} both, {c.neither} neither; exact "
-                 f"McNemar p = {fmt_p(c.p_value)})")
-  return "Paired by episode: " + "; ".join(notes) + "."
+                 f"McNemar {p_equals(c.p_value)})")
+  paired_any = any("paired_vs_first" in r for r in rows[1:])
+  return ("Paired by episode: " + "; ".join(notes) + "."
+          + (" " + CHECKPOINTS_NOT_RECIPES if paired_any else ""))
 
 
 def spread_notes(rows: list[dict[str, Any]]) -> str:
@@ -661,7 +663,7 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
   their success on the episodes all of them ran, and whether the runs differ by more than their
   shared episodes' noise: Cochran's Q, or for two runs the exact McNemar test. Stored in the
   rows as ``spread``."""
-  from mjx_octo.evaluation.stats import cochran_q, fmt_p, mcnemar_exact, paired_counts, rate_spread
+  from mjx_octo.evaluation.stats import cochran_q, mcnemar_exact, p_equals, paired_counts, rate_spread
   from train.compare import load, shared_successes
 
   groups: dict[str, list[dict[str, Any]]] = {}
@@ -695,8 +697,8 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
     notes.append(f"{name!r}, {len(runs)} runs: {each} on the {len(x)} episodes all ran "
                  f"(mean {100 * rates.mean():.1f}%, sd {100 * sd:.1f} points between runs, "
                  f"against {100 * noise:.1f} points of one run's eval noise; "
-                 + (f"exact McNemar p = {fmt_p(p)})" if len(runs) == 2 else
-                    f"Cochran's Q = {q:.2f}, p = {fmt_p(p)})"))
+                 + (f"exact McNemar {p_equals(p)})" if len(runs) == 2 else
+                    f"Cochran's Q = {q:.2f}, {p_equals(p)})"))
   return ("Repeats of one recipe: " + "; ".join(notes) + ".") if notes else ""
 
 

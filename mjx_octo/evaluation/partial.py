@@ -63,10 +63,11 @@ def code_digest(roots: Sequence[Path]) -> str:
   h = hashlib.sha256()
   for root in roots:
     root = Path(root)
-    for p in sorted(root.rglob("*")):
+    files = [root] if root.is_file() else sorted(root.rglob("*"))  # a module file, or a package
+    for p in files:
       if not p.is_file() or "__pycache__" in p.parts or p.suffix == ".pyc":
         continue
-      h.update(f"{root.name}/{p.relative_to(root)}\0".encode())
+      h.update(f"{root.name}/{p.relative_to(root) if p != root else ''}\0".encode())
       h.update(hashlib.sha256(p.read_bytes()).digest())
   return h.hexdigest()[:16]
 

@@ -156,6 +156,12 @@ def fmt_p(p: float) -> str:
   return "< 0.05"
 
 
+def p_equals(p: float) -> str:
+  """"p = 0.013" for prose; "p < 0.05" where ``fmt_p`` gives a bound, never "p = < 0.05"."""
+  text = fmt_p(p)
+  return f"p {text}" if text.startswith("<") else f"p = {text}"
+
+
 def paired_counts(success_a: Sequence[bool] | np.ndarray,
                   success_b: Sequence[bool] | np.ndarray) -> PairedCounts:
   """Counts of the four outcomes over episodes given in the same order for both policies."""
