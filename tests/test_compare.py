@@ -64,7 +64,8 @@ def test_counts_per_seed_and_distance_bin(tmp_path, capsys):
   # the verdict, then what it cannot say: two checkpoints are not two recipes
   out = capsys.readouterr().out.rstrip().splitlines()
   assert out[-2] == doc["verdict"] and out[-1] == doc["scope"] == compare.CHECKPOINTS_NOT_RECIPES
-  assert "training seed" in doc["scope"] and doc["scope"] in (tmp_path / "cmp" / "compare.md").read_text()
+  assert "training seed" in doc["scope"]
+  assert doc["scope"] in (tmp_path / "cmp" / "compare.md").read_text()
 
 
 def test_a_clear_difference_is_called_one(tmp_path):

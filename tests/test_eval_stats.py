@@ -123,10 +123,10 @@ def test_mcnemar_exact_equals_scipys_binomial_test():
   assert [fmt_p(p) for p in (0.0498, 0.04996, 0.05, 0.051, 0.0494)] == [
       "0.0498", "< 0.05", "0.05", "0.051", "0.049"]
   # prose: a bound reads "p < ...", never "p = < 0.05", and a verdict adds no second "< 0.05"
-  from train.compare import below_alpha
   assert [p_equals(p) for p in (0.04996, 0.0, 0.013, 0.21)] == [
       "p < 0.05", "p < 1e-300", "p = 0.013", "p = 0.21"]
-  assert [below_alpha(p_equals(p)) for p in (0.04996, 0.0, 0.013)] == ["", "", " < 0.05"]
+  assert [p_equals(p, alpha=0.05) for p in (0.04996, 0.0, 0.013, 0.21)] == [
+      "p < 0.05", "p < 1e-300", "p = 0.013 < 0.05", "p = 0.21"]
 
 
 def test_paired_counts():

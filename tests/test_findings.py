@@ -163,6 +163,11 @@ def test_plan_val_episodes_share_one_held_out_dataset(tmp_path):
   assert all(s["val"] is None and "--val-dataset" not in s["ft_args"] for s in F.plan(cfg))
 
 
+def _value(args, flag, default=None):
+  """The value a stage's argument list gives ``flag``, or ``default`` where it has none."""
+  return args[args.index(flag) + 1] if flag in args else default
+
+
 @pytest.mark.parametrize("name", PRESETS)
 def test_shipped_presets_plan(name):
   cfg = cli(F.FindingsConfig, ["--preset", name])
@@ -177,29 +182,26 @@ def test_shipped_presets_plan(name):
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
   if name == "finding_dart":  # one dataset per noise level, executed with that noise
     assert len({s["demos_dir"] for s in steps}) == 3
-    assert [s["demos_args"][s["demos_args"].index("--action-noise") + 1]
-            if "--action-noise" in s["demos_args"] else "0.0" for s in steps] == ["0.0", "0.3", "1.0"]
+    assert [_value(s["demos_args"], "--action-noise", "0.0") for s in steps] == ["0.0", "0.3", "1.0"]
   if name == "finding_train_seed":  # three datasets, three training seeds each, grouped
     assert len({s["demos_dir"] for s in steps}) == 3
-    assert [(s["variant"]["group"], s["ft_args"][s["ft_args"].index("--seed") + 1])
-            for s in steps] == [(g, str(seed)) for g in ("300 demos", "1000 demos", "300 DART demos")
-                                for seed in (0, 1, 2)]
-    noise = [s["demos_args"][s["demos_args"].index("--action-noise") + 1]
-             if "--action-noise" in s["demos_args"] else None for s in steps]
+    groups = ("300 demos", "1000 demos", "300 DART demos")
+    assert [(s["variant"]["group"], _value(s["ft_args"], "--seed")) for s in steps] == [
+        (g, str(seed)) for g in groups for seed in (0, 1, 2)]
     assert [s["demos"]["num_episodes"] for s in steps] == [300] * 3 + [1000] * 3 + [300] * 3
-    assert noise == [None] * 6 + ["1.0"] * 3
+    assert [_value(s["demos_args"], "--action-noise") for s in steps] == [None] * 6 + ["1.0"] * 3
   if name == "finding_recipe":  # one dataset; the seed's optimiser and Octo's, 3 seeds each
     assert len({s["demos_dir"] for s in steps}) == 1
     optims = [cli(FinetuneConfig, s["ft_args"]).optim for s in steps]
     want = {"seed's recipe": cli(FinetuneConfig, ["--preset", "ft_default"]).optim,
             "Octo's recipe": cli(FinetuneConfig, ["--preset", "ft_octo_recipe"]).optim}
-    assert [(s["variant"]["group"], s["ft_args"][s["ft_args"].index("--seed") + 1])
-            for s in steps] == [(g, str(seed)) for g in want for seed in (0, 1, 2)]
+    assert [(s["variant"]["group"], _value(s["ft_args"], "--seed")) for s in steps] == [
+        (g, str(seed)) for g in want for seed in (0, 1, 2)]
     assert optims == [want[s["variant"]["group"]] for s in steps]
     assert optims[0] != optims[3] and optims[3].clip_grad_norm == 1.0
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
-    assert [s["ft_args"][s["ft_args"].index("--proprio") + 1] for s in steps] == ["none", "qpos"]
+    assert [_value(s["ft_args"], "--proprio") for s in steps] == ["none", "qpos"]
 
 
 # ------------------------------------------------------------------ report pieces

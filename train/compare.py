@@ -48,11 +48,6 @@ CHECKPOINTS_NOT_RECIPES = (
     "several seeds and set their means against their spread (a findings group).")
 
 
-def below_alpha(p_text: str) -> str:
-  """The " < 0.05" a verdict adds to its p, unless the p is already a bound ("p < 1e-300")."""
-  return "" if p_text.startswith("p <") else " < 0.05"
-
-
 def episodes_path(arg: str) -> Path:
   path = Path(arg)
   if path.is_dir():
@@ -186,8 +181,8 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
             "neither", "McNemar p"]
   table = markdown_table(header, [_row(label, c) for label, c in rows])
   total = rows[0][1]
-  p_text = p_equals(total.p_value)
-  verdict = (f"A and B differ ({p_text}{below_alpha(p_text)}): {total.only_a} episodes "
+  p_text = p_equals(total.p_value, alpha=0.05)
+  verdict = (f"A and B differ ({p_text}): {total.only_a} episodes "
              f"succeed only with A, {total.only_b} only with B" if total.p_value < 0.05 else
              f"not told apart ({p_text}): {total.only_a} episodes succeed only "
              f"with A, {total.only_b} only with B")
@@ -257,7 +252,7 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
                                    f"{r['cochran_q']:.2f}", fmt_p(r["p_value"])] for r in rows])
   rates, sd, noise = rate_spread(x)
   p = rows[0]["p_value"]
-  p_text = p_equals(p) + (below_alpha(p_equals(p)) if p < 0.05 else "")
+  p_text = p_equals(p, alpha=0.05)
   each = ", ".join(f"{100 * v:.1f}%" for v in rates)
   verdict = (f"the {len(loaded)} evals {'differ' if p < 0.05 else 'are not told apart'} "
              f"(Cochran's Q = {rows[0]['cochran_q']:.2f}, {p_text}): rates {each}, "

@@ -663,7 +663,8 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
   their success on the episodes all of them ran, and whether the runs differ by more than their
   shared episodes' noise: Cochran's Q, or for two runs the exact McNemar test. Stored in the
   rows as ``spread``."""
-  from mjx_octo.evaluation.stats import cochran_q, mcnemar_exact, p_equals, paired_counts, rate_spread
+  from mjx_octo.evaluation.stats import (cochran_q, mcnemar_exact, p_equals, paired_counts,
+                                         rate_spread)
   from train.compare import load, shared_successes
 
   groups: dict[str, list[dict[str, Any]]] = {}

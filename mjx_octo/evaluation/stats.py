@@ -156,10 +156,13 @@ def fmt_p(p: float) -> str:
   return "< 0.05"
 
 
-def p_equals(p: float) -> str:
-  """"p = 0.013" for prose; "p < 0.05" where ``fmt_p`` gives a bound, never "p = < 0.05"."""
+def p_equals(p: float, alpha: float | None = None) -> str:
+  """"p = 0.013" for prose; "p < 0.05" where ``fmt_p`` gives a bound, never "p = < 0.05".
+  With ``alpha``, a p below it says so ("p = 0.013 < 0.05"), unless it already reads as a bound."""
   text = fmt_p(p)
-  return f"p {text}" if text.startswith("<") else f"p = {text}"
+  if text.startswith("<"):
+    return f"p {text}"
+  return f"p = {text}" + (f" < {alpha:g}" if alpha is not None and p < alpha else "")
 
 
 def paired_counts(success_a: Sequence[bool] | np.ndarray,
