@@ -102,10 +102,18 @@ def to_dict(cfg: Any) -> dict[str, Any]:
   return dataclasses.asdict(cfg)
 
 
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-  """Write JSON atomically: temp file then rename, so readers never see half a file."""
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+  """Temp file then rename, so a reader (or a run cut short mid-write) never sees half a file."""
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
-  os.replace(tmp, path)
+  try:
+    tmp.write_text(text)
+    os.replace(tmp, path)
+  except BaseException:
+    tmp.unlink(missing_ok=True)
+    raise
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+  write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")

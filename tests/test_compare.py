@@ -1,12 +1,12 @@
-"""train.compare: pairing two evals episode by episode, the McNemar table, its refusals, and
-Cochran's Q over three or more evals."""
+"""train.compare: pairing two evals episode by episode, the McNemar table, its refusals,
+Cochran's Q over three or more evals, and --recipes' test between recipes' runs."""
 
 import json
 
 import pytest
 
 from mjx_octo.evaluation import episodes as ep_io
-from mjx_octo.evaluation.stats import cochran_q, mcnemar_exact
+from mjx_octo.evaluation.stats import cochran_q, mcnemar_exact, recipe_gap
 from train import compare
 
 
@@ -159,3 +159,61 @@ def test_three_evals_get_cochrans_q_on_the_episodes_all_hold(tmp_path, capsys):
   assert compare.evals_first(["--names", a, b, c, a, b, c]) == [a, b, c, "--names", a, b, c]
   with pytest.raises(SystemExit, match=r"one label per eval \(3; got 2\)"):
     compare.main(["--names", "x", "y", a, b, c, "--common-only"])
+
+
+def test_recipes_set_each_recipes_runs_against_the_firsts(tmp_path, capsys):
+  """--recipes groups the evals into recipes: each one's runs, mean and sd on the shared
+  episodes, and each later recipe's gap to the first by Welch's test on the runs' rates."""
+  runs = {"a0": [1, 1, 1, 0, 0, 0, 0, 0], "a1": [1, 1, 0, 0, 0, 0, 0, 0],
+          "b0": [1, 1, 1, 1, 1, 1, 0, 0], "b1": [1, 1, 1, 1, 1, 1, 1, 0],
+          "b2": [1, 1, 1, 1, 1, 0, 0, 0]}
+  dirs = {k: write(tmp_path / k, records(k, v)) for k, v in runs.items()}
+  # the recipes' runs need not be listed together: labels go by eval
+  order = ["a0", "b0", "a1", "b1", "b2"]
+  doc = compare.main([*(dirs[k] for k in order), "--recipes", "A", "B", "A", "B", "B",
+                      "--out", str(tmp_path / "cmp")])
+  rows = {r["recipe"]: r for r in doc["recipes"]}
+  assert list(rows) == ["A", "B"]
+  assert rows["A"]["runs"] == ["a0", "a1"] and rows["B"]["runs"] == ["b0", "b1", "b2"]
+  assert rows["A"]["rates"] == [0.375, 0.25] and rows["B"]["mean"] == pytest.approx(0.75)
+  assert rows["A"]["vs_first"] is None
+  gap = recipe_gap([0.375, 0.25], [0.75, 0.875, 0.625])
+  vs = rows["B"]["vs_first"]
+  assert vs["against"] == "A" and vs["diff"] == pytest.approx(0.4375)
+  assert vs["p_value"] == pytest.approx(gap.p_value) and vs["df"] == pytest.approx(gap.df)
+  told = "differ" if gap.p_value < 0.05 else "are not told apart"
+  assert doc["recipe_verdict"].startswith(
+      f"'B' against 'A': +43.8 points, 95% CI [{100 * gap.ci_low:+.1f}, "
+      f"{100 * gap.ci_high:+.1f}] (Welch t = {gap.t:.2f} on {gap.df:.1f} df")
+  assert f"the recipes {told}." in doc["recipe_verdict"]
+  assert doc["recipe_verdict"].endswith(compare.RUNS_ARE_THE_SAMPLE)
+  md = (tmp_path / "cmp" / "compare.md").read_text()
+  assert "## Recipes" in md and doc["recipe_table"] in md
+  assert doc["recipe_plot"] == "recipes.png" and "](recipes.png)" in md
+  assert (tmp_path / "cmp" / "recipes.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  assert "| B      | 3    | 75.0%, 87.5%, 62.5% | 75.0% | 12.5" in doc["recipe_table"]
+  assert capsys.readouterr().out.rstrip().endswith(doc["recipe_verdict"])
+  # without --recipes: no recipe section
+  assert "recipes" not in compare.main([dirs["a0"], dirs["a1"], dirs["b0"]])
+  # one label per eval, two or more recipes, two or more runs each: else a clear error
+  five = [dirs[k] for k in order]
+  with pytest.raises(SystemExit, match=r"--recipes takes one recipe label per eval \(5; got 4\)"):
+    compare.main([*five, "--recipes", "A", "B", "A", "B"])
+  with pytest.raises(SystemExit, match=r"--recipes names one recipe \('A'\)"):
+    compare.main([*five, "--recipes", "A", "A", "A", "A", "A"])
+  with pytest.raises(SystemExit, match=r"recipes 'A' and 'B' have one run each"):
+    compare.main([dirs["a0"], dirs["b0"], "--recipes", "A", "B"])
+  with pytest.raises(SystemExit, match=r"recipes 'A' and 'C' have one run each"):
+    compare.main([dirs["a0"], dirs["b0"], dirs["b1"], dirs["a1"], "--recipes", "A", "B", "B", "C"])
+
+  # a recipe of one run: tested as a new run of the first recipe's runs (t prediction interval)
+  lone = compare.main([dirs["b0"], dirs["b1"], dirs["b2"], dirs["a0"], "--recipes", "B", "B",
+                       "B", "A (one run)", "--out", str(tmp_path / "lone")])
+  one = lone["recipes"][1]
+  assert one["sd"] is None and one["vs_first"]["test"] == "one run against the other recipe's runs"
+  g1 = recipe_gap([0.75, 0.875, 0.625], [0.375])
+  assert one["vs_first"]["p_value"] == pytest.approx(g1.p_value) and g1.df == 2
+  assert "'A (one run)' against 'B': -37.5 points" in lone["recipe_verdict"]
+  assert lone["recipe_verdict"].endswith(compare.LONE_RUN_NOTE)
+  assert "(one run)" in lone["recipe_table"].splitlines()[-1]
+  assert (tmp_path / "lone" / "recipes.png").is_file()

@@ -1,5 +1,6 @@
 """Wilson intervals against published values, pooling over seeds, steps to success, tables, the
-exact McNemar test of paired episodes, and Cochran's Q over several runs."""
+exact McNemar test of paired episodes, Cochran's Q over several runs, and Welch's test between
+two recipes' runs."""
 
 import math
 
@@ -8,7 +9,7 @@ import pytest
 
 from mjx_octo.evaluation import tables
 from mjx_octo.evaluation.stats import (cochran_q, fmt_p, mcnemar_exact, p_equals, paired_counts,
-                                      pooled_stats, success_stats, wilson_interval)
+                                      pooled_stats, recipe_gap, success_stats, wilson_interval)
 
 # (successes, n) -> Wilson 95% interval (z = 1.96), as quoted in the literature
 # (e.g. Newcombe 1998, Brown, Cai & DasGupta 2001) and by statsmodels' proportion_confint.
@@ -155,3 +156,40 @@ def test_cochran_q_known_value_and_mcnemar_case():
   assert cochran_q(np.zeros((5, 3), bool)) == (0.0, 1.0)
   with pytest.raises(ValueError, match="runs >= 2"):
     cochran_q(a[:, None])
+
+
+def test_recipe_gap_is_welchs_test_on_the_runs_rates():
+  """Written out from Welch's formulas: se from each recipe's own variance, Welch-Satterthwaite
+  df, a two-sided t p-value and interval."""
+  from scipy.stats import t as t_dist
+
+  a, b = np.array([0.654, 0.609, 0.697]), np.array([0.414, 0.622, 0.734, 0.70])
+  va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+  se = math.sqrt(va + vb)
+  df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+  diff = b.mean() - a.mean()
+  g = recipe_gap(a, b)
+  assert (g.runs_a, g.runs_b) == (3, 4)
+  assert g.diff == pytest.approx(diff) and g.t == pytest.approx(diff / se)
+  assert g.df == pytest.approx(df) and g.p_value == pytest.approx(2 * t_dist.sf(abs(diff / se), df))
+  half = t_dist.ppf(0.975, df) * se
+  assert (g.ci_low, g.ci_high) == (pytest.approx(diff - half), pytest.approx(diff + half))
+  assert g.sd_a == pytest.approx(a.std(ddof=1)) and g.mean_b == pytest.approx(b.mean())
+  assert g.tested and recipe_gap(b, a).diff == pytest.approx(-diff)
+  # the same rates, tighter runs: the same gap becomes a clear one
+  tight = recipe_gap([0.60, 0.61, 0.59], [0.70, 0.71, 0.69])
+  assert tight.diff == pytest.approx(0.10) and tight.p_value < 1e-3 and tight.ci_low > 0
+  assert g.test == "Welch"
+  # no spread in either recipe: nothing to set the gap against
+  flat = recipe_gap([0.5, 0.5], [0.6, 0.6])
+  assert not flat.tested and flat.diff == pytest.approx(0.1) and math.isnan(flat.ci_low)
+  # one run against three: a new draw from the three runs' spread, on n - 1 df
+  lone = recipe_gap(a, [0.94])
+  se1 = a.std(ddof=1) * math.sqrt(1 + 1 / 3)
+  assert lone.test == "one run against the other recipe's runs" and lone.sd_b is None
+  assert lone.df == 2 and lone.t == pytest.approx((0.94 - a.mean()) / se1)
+  assert lone.p_value == pytest.approx(2 * t_dist.sf(lone.t, 2))
+  assert lone.ci_high - lone.diff == pytest.approx(t_dist.ppf(0.975, 2) * se1)
+  assert recipe_gap([0.94], a).t == pytest.approx(-lone.t)  # either side may be the lone run
+  with pytest.raises(ValueError, match="two or more runs"):
+    recipe_gap([0.5], [0.6])

@@ -362,3 +362,29 @@ def test_resume_of_a_training_curve_builds_only_what_it_runs(real_stack, tmp_pat
   a = ep_io.read_csv(tmp_path / "full" / "episodes.csv")
   b = ep_io.read_csv(tmp_path / "cut" / "episodes.csv")
   assert a == b  # the same episodes, step by step
+
+
+def test_reports_are_written_whole_or_not_at_all(tmp_path, monkeypatch):
+  """write_text_atomic (results.md, FINDINGS.md, compare.md, episodes.csv, every JSON): a write
+  that fails midway leaves the old file as it was and no temp file beside it."""
+  from mjx_octo.config import write_json, write_text_atomic
+
+  path = tmp_path / "run" / "results.md"
+  write_text_atomic(path, "first\n")  # makes the folder
+  write_text_atomic(path, "second\n")
+  assert path.read_text() == "second\n"
+  real = Path.write_text
+
+  def half_then_fail(self, text, *a, **k):
+    real(self, text[: len(text) // 2], *a, **k)
+    raise OSError("disk full")
+
+  monkeypatch.setattr(Path, "write_text", half_then_fail)
+  with pytest.raises(OSError, match="disk full"):
+    write_text_atomic(path, "third, longer\n")
+  with pytest.raises(OSError, match="disk full"):
+    write_json(tmp_path / "run" / "summary.json", {"a": 1})
+  monkeypatch.undo()
+  assert path.read_text() == "second\n"
+  assert not (tmp_path / "run" / "summary.json").exists()
+  assert [p.name for p in path.parent.iterdir()] == ["results.md"]

@@ -311,6 +311,9 @@ def test_cpu_smoke_end_to_end(tmp_path, tmp_path_factory, capsys):
   assert all(table[2 + i].startswith(f"| {n} ") for i, n in enumerate(names))
   md = (out / "FINDINGS.md").read_text()
   assert saved["table"] in md and "loss_vs_success.png" in md
+  # no groups of runs here: no recipe test, no plot of it
+  assert saved["recipes"] is None and saved["recipes_plot"] is None and saved["recipes_note"] == ""
+  assert not (out / "recipes.png").exists()
   assert (out / "loss_vs_success.png").read_bytes()[:4] == b"\x89PNG"
   assert capsys.readouterr().out.rstrip().endswith(table[-1].rstrip())
 
@@ -407,6 +410,31 @@ def test_spread_note_over_the_repeats_of_one_recipe(tmp_path):
                                    "share no episode).")
   rows.append({"variant": "gone", "group": "300 demos", "eval": {"dir": str(tmp_path / "gone")}})
   assert "'300 demos': not compared (train.compare: " in F.spread_notes(rows)
+
+
+def test_recipe_note_sets_each_group_against_the_first(tmp_path):
+  """Two or more groups of two or more runs: the later group's mean against the first's on the
+  episodes all their runs ran (Welch, as train.compare --recipes); else no note."""
+  from mjx_octo.evaluation.stats import recipe_gap
+
+  def eval_dir(name, successes, group):
+    d = _eval_csv(tmp_path / name, name, successes, range(len(successes)), seed=1)
+    return {"variant": name, "group": group, "eval": {"dir": d}}
+
+  rows = [eval_dir("plain", [1, 0, 1, 0], ""),
+          eval_dir("p0", [1, 1, 0, 0], "plain demos"), eval_dir("p1", [1, 0, 0, 0], "plain demos"),
+          eval_dir("d0", [1, 1, 1, 1], "DART"), eval_dir("d1", [1, 1, 1, 0], "DART"),
+          eval_dir("lone", [1, 1, 1, 1], "one run")]
+  note, recipes = F.recipe_notes(rows)
+  gap = recipe_gap([0.5, 0.25], [1.0, 0.75])
+  assert note.startswith("Recipes, on the 4 episodes all their runs ran:"), note
+  assert [r["recipe"] for r in recipes] == ["plain demos", "DART"]  # no "one run", no ungrouped
+  assert recipes[1]["vs_first"]["p_value"] == pytest.approx(gap.p_value)
+  assert "'DART' against 'plain demos': +50.0 points" in note
+  assert F.recipe_notes(rows[:3]) == ("", None)  # one group of runs: nothing to compare
+  rows.append({"variant": "gone", "group": "DART", "eval": {"dir": str(tmp_path / "gone")}})
+  note, recipes = F.recipe_notes(rows)
+  assert note.startswith("Recipes not compared (train.compare: ") and recipes is None
 
 
 def test_group_must_be_a_string():

@@ -8,6 +8,9 @@ comparing two Wilson intervals. ``--distance-bins 0.2`` splits the counts by sta
 and ``--height-bins 0.7`` by the target's height (metres), to show where one policy gains.
 Three or more evals (``A B C ...``, e.g. one recipe's training seeds) get Cochran's Q instead,
 McNemar's test for k runs: do they succeed equally often on the episodes all of them hold?
+Those p-values test checkpoints. To test recipes, give each eval its recipe with ``--recipes``
+(``A1 A2 A3 B1 B2 B3 --recipes 300 300 300 1000 1000 1000``): the training runs become the
+sample, and each later recipe's mean rate is set against the first's by Welch's t-test.
 See docs/EVAL.md.
 """
 
@@ -22,7 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 import tyro
 
-from mjx_octo.config import cli, write_json
+from mjx_octo.config import cli, write_json, write_text_atomic
 from mjx_octo.evaluation.stats import fmt_p, p_equals
 
 POSITION_TOL = 1e-5  # metres / radians: CSV floats of one episode, written by two runs
@@ -33,6 +36,9 @@ class CompareConfig:
   """Paired comparison of evals on the same episodes (python -m train.compare A B [C ...])."""
   evals: tyro.conf.Positional[tuple[str, ...]] = ()  # two or more eval dirs (or episodes.csv files)
   names: tuple[str, ...] = ()  # one label per eval; default: each file's policy name
+  # one recipe label per eval: evals sharing one are training runs of one recipe (two or more
+  # each), and each later recipe is tested against the first on its runs' rates
+  recipes: tuple[str, ...] = ()
   distance_bins: tuple[float, ...] = ()  # start-distance edges (m) for per-bin rows, e.g. 0.2
   height_bins: tuple[float, ...] = ()  # target-height (z) edges (m) for per-bin rows, e.g. 0.7
   # compare on the episodes both hold (seeds 0-2 of a 0-3 sweep); off: any unmatched one is an error
@@ -45,7 +51,98 @@ class CompareConfig:
 CHECKPOINTS_NOT_RECIPES = (
     "The p counts eval episodes only: it tests these two checkpoints, not their recipes, whose "
     "runs can differ by more with the training seed alone; to compare recipes, train each with "
-    "several seeds and set their means against their spread (a findings group).")
+    "several seeds and set their means against their spread (a findings group, or "
+    "--recipes).")
+
+# Welch's p below treats the runs as the sample; say so beside it, since with three runs a side
+# only gaps of several between-run sds can show.
+RUNS_ARE_THE_SAMPLE = (
+    "Recipes are compared on their runs' rates (Welch's t-test, the training runs as the "
+    "sample): with few runs a side the interval is wide, and only a gap of several sds between "
+    "runs can show.")
+# A lone run has no spread of its own: it is tested as a new run of the other recipe.
+LONE_RUN_NOTE = (
+    "A recipe of one run is tested as a new run of the other (t prediction interval): that "
+    "rejects \"the same recipe\", but its interval for the gap assumes both recipes spread "
+    "alike, which only repeats of the lone run can show.")
+
+
+def recipe_groups(names: Sequence[str], recipes: Sequence[str], where: str) -> dict[str, list[int]]:
+  """Eval indices per recipe label, in order of first appearance. Each later recipe is set
+  against the first, so of each such pair one needs two or more runs, to show a spread."""
+  if len(recipes) != len(names):
+    raise SystemExit(f"{where}: --recipes takes one recipe label per eval ({len(names)}; got "
+                     f"{len(recipes)})")
+  groups: dict[str, list[int]] = {}
+  for i, label in enumerate(recipes):
+    groups.setdefault(label, []).append(i)
+  if len(groups) < 2:
+    raise SystemExit(f"{where}: --recipes names one recipe ({recipes[0]!r}); give two or more, "
+                     "each with its training runs")
+  labels = list(groups)
+  if len(groups[labels[0]]) < 2:
+    lone = [label for label in labels[1:] if len(groups[label]) < 2]
+    if lone:
+      raise SystemExit(f"{where}: --recipes: recipes {labels[0]!r} and {lone[0]!r} have one run "
+                       "each; of two recipes set against each other one needs two or more "
+                       "training runs to show a spread")
+  return groups
+
+
+def recipe_comparison(names: Sequence[str], groups: dict[str, list[int]],
+                      rates: np.ndarray) -> tuple[list[dict[str, Any]], str, str]:
+  """Each recipe's runs, mean and sd, and each later recipe's gap to the first (Welch): the
+  rows, a markdown table and one sentence per later recipe."""
+  from mjx_octo.evaluation.stats import LONE_RUN, recipe_gap
+  from mjx_octo.evaluation.tables import markdown_table
+
+  labels = list(groups)
+  first = rates[groups[labels[0]]]
+  rows, lines, lone_run_used = [], [], False
+  for label in labels:
+    r = rates[groups[label]]
+    row = {"recipe": label, "runs": [names[i] for i in groups[label]], "rates": r.tolist(),
+           "mean": float(r.mean()), "sd": float(np.std(r, ddof=1)) if r.size > 1 else None,
+           "vs_first": None}
+    if label != labels[0]:
+      gap = recipe_gap(first, r)
+      row["vs_first"] = {"against": labels[0], **gap.to_dict()}
+      lone = gap.test == LONE_RUN
+      lone_run_used = lone_run_used or lone
+      head = f"{label!r} against {labels[0]!r}: {100 * gap.diff:+.1f} points"
+      if not gap.tested:
+        lines.append(f"{head}, not tested (no run differs from another)")
+      elif lone:
+        lone_label, other = (label, labels[0]) if r.size == 1 else (labels[0], label)
+        told = (f"the one run of {lone_label!r} is no run of {other!r}, so the recipes differ"
+                if gap.p_value < 0.05 else
+                f"the one run of {lone_label!r} could be a run of {other!r}: not told apart")
+        lines.append(f"{head}, 95% CI [{100 * gap.ci_low:+.1f}, {100 * gap.ci_high:+.1f}] if both "
+                     f"spread alike (t = {gap.t:.2f} on {gap.df:.0f} df, "
+                     f"{p_equals(gap.p_value, alpha=0.05)}): {told}")
+      else:
+        told = "differ" if gap.p_value < 0.05 else "are not told apart"
+        lines.append(f"{head}, 95% CI [{100 * gap.ci_low:+.1f}, {100 * gap.ci_high:+.1f}] (Welch "
+                     f"t = {gap.t:.2f} on {gap.df:.1f} df, {p_equals(gap.p_value, alpha=0.05)}): "
+                     f"the recipes {told}")
+    rows.append(row)
+
+  def gap_cells(v: dict[str, Any] | None) -> list[str]:
+    if v is None:
+      return ["—", "—"]
+    if not math.isfinite(v["p_value"]):
+      return [f"{100 * v['diff']:+.1f} (not tested)", "—"]
+    return [f"{100 * v['diff']:+.1f} [{100 * v['ci_low']:+.1f}, {100 * v['ci_high']:+.1f}]",
+            fmt_p(v["p_value"]) + (" (one run)" if v["test"] == LONE_RUN else "")]
+
+  table = markdown_table(
+      ["recipe", "runs", "each run", "mean", "sd between runs", f"vs {labels[0]}: points [95% CI]",
+       "p"],
+      [[r["recipe"], str(len(r["runs"])), ", ".join(f"{100 * v:.1f}%" for v in r["rates"]),
+        f"{100 * r['mean']:.1f}%", "—" if r["sd"] is None else f"{100 * r['sd']:.1f}",
+        *gap_cells(r["vs_first"])] for r in rows])
+  notes = RUNS_ARE_THE_SAMPLE + (" " + LONE_RUN_NOTE if lone_run_used else "")
+  return rows, table, "; ".join(lines) + ". " + notes
 
 
 def episodes_path(arg: str) -> Path:
@@ -150,9 +247,7 @@ def _episode_groups(a: dict[str, np.ndarray], ia: np.ndarray,
 
 def _write(out: Path, doc: dict[str, Any], md: list[str]) -> None:
   write_json(out / "compare.json", doc)
-  tmp = out / ".compare.md.tmp"
-  tmp.write_text("\n".join(md))
-  tmp.replace(out / "compare.md")
+  write_text_atomic(out / "compare.md", "\n".join(md))
   print(f"[compare] wrote {out}/compare.json, compare.md")
 
 
@@ -165,6 +260,8 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
   if cfg.names and len(cfg.names) != len(cfg.evals):
     raise SystemExit(f"train.compare: --names takes one label per eval ({len(cfg.evals)}; got "
                      f"{len(cfg.names)})")
+  if cfg.recipes:
+    recipe_groups(cfg.evals, cfg.recipes, "train.compare")
   for flag, edges in (("--distance-bins", cfg.distance_bins), ("--height-bins", cfg.height_bins)):
     if not all(math.isfinite(e) and e > 0 for e in edges):
       raise SystemExit(f"train.compare: {flag} must be > 0 m (got {edges})")
@@ -266,11 +363,23 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
          "distance_bins": list(cfg.distance_bins), "height_bins": list(cfg.height_bins),
          "common_only": cfg.common_only, "episodes_compared": int(ia.size)}
   legend = "\n".join(f"{l} = {n} ({pj})" for l, n, (pj, _, _) in zip(letters, names, loaded))
+  md = [f"# {len(loaded)} evals on the same episodes: {', '.join(names)}", "",
+        *(f"{l}: `{pj}`  " for l, (pj, _, _) in zip(letters, loaded)), "", table, "",
+        verdict + ".", ""]
+  text = f"{legend}\n\n{table}\n\n{verdict}"
+  if cfg.recipes:
+    groups = recipe_groups(names, cfg.recipes, "train.compare")
+    doc["recipes"], doc["recipe_table"], doc["recipe_verdict"] = recipe_comparison(
+        names, groups, rates)
+    md += ["## Recipes", "", doc["recipe_table"], "", doc["recipe_verdict"], ""]
+    text += f"\n\n{doc['recipe_table']}\n\n{doc['recipe_verdict']}"
   if cfg.out:
-    _write(Path(cfg.out), doc, [f"# {len(loaded)} evals on the same episodes: {', '.join(names)}",
-                                "", *(f"{l}: `{pj}`  " for l, (pj, _, _) in zip(letters, loaded)),
-                                "", table, "", verdict + ".", ""])
-  print(f"{legend}\n\n{table}\n\n{verdict}", flush=True)
+    if cfg.recipes:
+      from mjx_octo.evaluation.plots import recipe_runs
+      doc["recipe_plot"] = recipe_runs(doc["recipes"], Path(cfg.out) / "recipes.png").name
+      md += [f"![runs by recipe]({doc['recipe_plot']})", ""]
+    _write(Path(cfg.out), doc, md)
+  print(text, flush=True)
   return doc
 
 
@@ -278,8 +387,8 @@ def evals_first(argv: Sequence[str]) -> list[str]:
   """tyro's variable-length flags (--names, --distance-bins, --height-bins) take every later
   token as a value, so ``--names a b A B`` would leave no evals: move the arguments that are
   evals (a dir holding episodes.csv, or a .csv file) to the front, so flags may come before or
-  after them. ``--out``'s value is never an eval; ``--names`` takes a label that names an eval
-  dir only while enough eval-like tokens are left for its labels."""
+  after them. ``--out``'s value is never an eval; ``--names`` and ``--recipes`` take a label
+  that names an eval dir only while enough eval-like tokens are left for their labels."""
   def looks_like_eval(tok: str) -> bool:
     path = Path(tok)
     return not tok.startswith("-") and (
@@ -292,7 +401,7 @@ def evals_first(argv: Sequence[str]) -> list[str]:
     if i in out_value:
       rest.append(tok)
     elif tok.startswith("-"):
-      naming, labels = tok == "--names", 0
+      naming, labels = tok in ("--names", "--recipes"), 0
       rest.append(tok)
     elif naming and (not looks_like_eval(tok) or labels + 1 <= left - 1):
       left -= looks_like_eval(tok)  # a label, though it names an eval dir

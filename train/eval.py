@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
-from mjx_octo.config import cli, to_dict, write_json
+from mjx_octo.config import cli, to_dict, write_json, write_text_atomic
 
 
 @dataclasses.dataclass
@@ -309,7 +309,7 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   if cfg.training_curve:
     md += [tables.curve_table(curve), ""]
   md += [headline, ""]
-  (out / "results.md").write_text("\n".join(md))
+  write_text_atomic(out / "results.md", "\n".join(md))
   files["results_md"] = "results.md"
   write_json(out / "summary.json", summary)
   partial.clear(out)

@@ -42,7 +42,8 @@ from typing import Any, Mapping, Sequence
 
 import tyro
 
-from mjx_octo.config import ConfigError, cli, find_preset, to_dict, write_json
+from mjx_octo.config import (ConfigError, cli, find_preset, to_dict, write_json,
+                             write_text_atomic)
 
 SHIPPED_TEACHER = Path(__file__).resolve().parents[1] / "mjx_octo" / "pretrained" / "teacher_sac"
 STAGES = ("demos", "ft", "eval")
@@ -703,6 +704,32 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
   return ("Repeats of one recipe: " + "; ".join(notes) + ".") if notes else ""
 
 
+def recipe_notes(rows: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]] | None]:
+  """With two or more groups of two or more runs, each later group's mean success against the
+  first's on the episodes all their runs ran, with Welch's t-test on the runs' rates (as
+  ``train.compare --recipes``): the note, and the rows for findings.json (None if no test)."""
+  from train.compare import load, recipe_comparison, shared_successes
+
+  runs = [r for r in rows if r.get("group")]
+  counts: dict[str, int] = {}
+  for r in runs:
+    counts[r["group"]] = counts.get(r["group"], 0) + 1
+  runs = [r for r in runs if counts[r["group"]] >= 2]
+  if len({r["group"] for r in runs}) < 2:
+    return "", None
+  try:  # a note: never lose the finished run's report over it
+    _, x = shared_successes([load(r["eval"]["dir"]) for r in runs], common_only=True)
+  except SystemExit as e:
+    return f"Recipes not compared ({e}).", None
+  if not len(x):
+    return "Recipes not compared (their runs share no episode).", None
+  groups: dict[str, list[int]] = {}
+  for i, r in enumerate(runs):
+    groups.setdefault(r["group"], []).append(i)
+  recipes, table, verdict = recipe_comparison([r["variant"] for r in runs], groups, x.mean(axis=0))
+  return f"Recipes, on the {len(x)} episodes all their runs ran:\n\n{table}\n\n{verdict}", recipes
+
+
 def loss_notes(rows: Sequence[Mapping[str, Any]]) -> str:
   """The train-loss line, then the held-out-loss line when the finetunes logged one."""
   notes = [loss_note(rows)]
@@ -728,6 +755,11 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   note = loss_notes(rows)
   paired = paired_notes(rows)
   spread = spread_notes(rows)
+  recipes_note, recipes = recipe_notes(rows)
+  recipes_png = None
+  if recipes:
+    from mjx_octo.evaluation.plots import recipe_runs
+    recipes_png = recipe_runs(recipes, out / "recipes.png", cfg.title or "Success per run, by recipe")
   eps = rows[0]["eval"]
   scale = (f"{len(eps['seeds'])} seed(s) ({', '.join(map(str, eps['seeds']))}) x {eps['num_envs']} "
            f"episodes per variant, identical episodes for every variant; success pooled over seeds "
@@ -751,6 +783,10 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
     md += [paired, ""]
   if spread:
     md += [spread, ""]
+  if recipes_note:
+    md += [recipes_note, ""]
+  if recipes_png is not None:
+    md += [f"![runs by recipe]({recipes_png.name})", ""]
   if note:
     md += [note, ""]
   if png is not None:
@@ -758,21 +794,25 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   md += ["```bash", command, "```", "",
          f"Device: {device['platform']} {device['device_kind']} x{device['count']} "
          f"(JAX {device['jax']}); date {date}; wall {wall_s / 60:.1f} min.", ""]
-  (out / "FINDINGS.md").write_text("\n".join(md))
+  write_text_atomic(out / "FINDINGS.md", "\n".join(md))
   doc = {"title": cfg.title, "expectation": cfg.expectation, "preset": cfg.preset,
          "command": command, "table": table, "columns": table_columns(rows), "rows": rows,
          "val_demos": val,
          "loss_note": note, "paired_note": paired, "spread_note": spread,
+         "recipes_note": recipes_note, "recipes": recipes,
+         "recipes_plot": recipes_png.name if recipes_png else None,
          "plot": png.name if png else None, "config": to_dict(cfg),
          "teacher": teacher_dir(cfg), "device": device, "date": date, "wall_s": wall_s}
   write_json(out / "findings.json", doc)
   print(f"\n[findings] wrote {out}/: FINDINGS.md, findings.json"
-        f"{', ' + png.name if png else ''}; per variant: <variant>/ft, <variant>/eval; demos/")
+        f"{', ' + png.name if png else ''}{', ' + recipes_png.name if recipes_png else ''}; per variant: <variant>/ft, <variant>/eval; demos/")
   print(f"\n{cfg.title or 'Findings'}: {scale}\n")
   if paired:
     print(paired + "\n")
   if spread:
     print(spread + "\n")
+  if recipes_note:
+    print(recipes_note + "\n")
   if note:
     print(note + "\n")
   print(table, flush=True)

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_octo.compilation import enable_compile_cache
-from mjx_octo.config import cli, to_dict, write_json
+from mjx_octo.config import cli, to_dict, write_json, write_text_atomic
 from mjx_octo.finetune import checkpointing as ckpt_lib
 from mjx_octo.finetune import data as data_lib
 from mjx_octo.finetune import parallel
@@ -609,9 +609,7 @@ def trim_metrics(path: Path, step: int) -> None:
         keep.append(line)
     except (ValueError, KeyError, TypeError):
       continue
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text("".join(f"{line}\n" for line in keep))
-  os.replace(tmp, path)
+  write_text_atomic(path, "".join(f"{line}\n" for line in keep))
 
 
 def saveable(state: TrainState) -> TrainState:

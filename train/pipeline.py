@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from mjx_octo.config import cli, to_dict, write_json
+from mjx_octo.config import cli, to_dict, write_json, write_text_atomic
 
 SHIPPED_TEACHER = Path(__file__).resolve().parents[1] / "mjx_octo" / "pretrained" / "teacher_sac"
 
@@ -116,7 +116,8 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
   summary = {"teacher": teacher_desc, "octo_checkpoint": octo_ckpt, "timings_s": timings,
              "eval_dirs": dirs, "table": table}
   write_json(out / "pipeline_summary.json", summary)
-  (out / "RESULTS.md").write_text(
+  write_text_atomic(
+      out / "RESULTS.md",
       f"# Pipeline results (CPU small scale)\n\nTeacher: {teacher_desc}. Octo: octo_cpu, trained from "
       f"scratch for {cfg.ft_steps} steps (no pretrained weights offline).\n\n{table}\n")
   print(f"\n[pipeline] outputs in {out}/ (RESULTS.md, eval/*/episodes.csv, octo_ft/, demos/)")

@@ -17,6 +17,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from mjx_octo.config import write_text_atomic
+
 SCHEMA_VERSION = 1
 NUM_JOINTS = 7
 
@@ -74,7 +76,7 @@ def write_csv(path: str | os.PathLike, records: Sequence[EpisodeRecord]) -> None
   for rec in records:
     row = _flat(rec)
     w.writerow({k: (_fmt_float(v) if isinstance(v, float) else v) for k, v in row.items()})
-  _atomic_write(Path(path), buf.getvalue())
+  write_text_atomic(path, buf.getvalue())
 
 
 def write_json(path: str | os.PathLike, records: Sequence[EpisodeRecord],
@@ -82,7 +84,7 @@ def write_json(path: str | os.PathLike, records: Sequence[EpisodeRecord],
   """Write ``{"schema_version", "meta", "episodes": [...]}`` atomically."""
   doc = {"schema_version": SCHEMA_VERSION, "meta": meta or {},
          "episodes": [_to_json(r) for r in records]}
-  _atomic_write(Path(path), json.dumps(doc, indent=1, default=_json_default) + "\n")
+  write_text_atomic(path, json.dumps(doc, indent=1, default=_json_default) + "\n")
 
 
 def _to_json(rec: EpisodeRecord) -> dict[str, Any]:
@@ -98,13 +100,6 @@ def _json_default(x: Any) -> Any:
   if isinstance(x, np.ndarray):
     return x.tolist()
   return str(x)
-
-
-def _atomic_write(path: Path, text: str) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(text)
-  os.replace(tmp, path)
 
 
 def _parse_bool(v: Any, where: str) -> bool:

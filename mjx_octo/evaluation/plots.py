@@ -97,3 +97,29 @@ def success_curve(points: Sequence[Mapping], path: str | os.PathLike,
     ax2.legend(loc="upper right", fontsize=8)
   ax.set_title(title)
   return _save(fig, path)
+
+
+def recipe_runs(recipes: Sequence[Mapping], path: str | os.PathLike,
+                title: str = "Success per training run, by recipe") -> Path:
+  """Each recipe's runs as dots with their mean and ±1 sd between runs: how far one recipe's
+  runs spread is what a single run's interval cannot show."""
+  fig, ax = _figure(max(4.0, 1.6 * len(recipes) + 1.5), 4.0)
+  for i, r in enumerate(recipes):
+    rates = np.asarray(r["rates"], float) * 100
+    offsets = np.linspace(-0.12, 0.12, rates.size) if rates.size > 1 else np.zeros(1)
+    ax.scatter(i + offsets, rates, s=28, color="tab:blue", zorder=3,
+               label="one training run" if i == 0 else None)
+    mean = 100 * r["mean"]
+    sd = 0.0 if r.get("sd") is None else 100 * r["sd"]  # one run: no spread to draw
+    ax.errorbar([i + 0.3], [mean], yerr=[[sd], [sd]], fmt="_", markersize=16, capsize=4,
+                color="black", label="mean ± sd between runs" if i == 0 else None)
+    ax.annotate(f"{mean:.1f}%", (i + 0.38, mean), fontsize=8, va="center")
+  ax.set_xticks(range(len(recipes)))
+  ax.set_xticklabels([f"{r['recipe']}\n({len(r['rates'])} runs)" for r in recipes], fontsize=8)
+  ax.set_xlim(-0.5, len(recipes) - 0.2)
+  ax.set_ylim(-2, 102)
+  ax.set_ylabel("success on the shared episodes (%)")
+  ax.grid(axis="y", alpha=0.3)
+  ax.legend(fontsize=8, loc="lower right")
+  ax.set_title(title, fontsize=10)
+  return _save(fig, path)

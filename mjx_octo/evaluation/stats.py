@@ -205,3 +205,79 @@ def rate_spread(success: Sequence[Sequence[bool]] | np.ndarray) -> tuple[np.ndar
   rates = x.mean(axis=0)
   mean = float(rates.mean())
   return rates, float(np.std(rates, ddof=1)), float(np.sqrt(mean * (1 - mean) / x.shape[0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class RecipeGap:
+  """Two recipes, each trained one or more times: the gap between their mean success rates
+  (``diff`` = mean_b - mean_a), its 95% interval and p. ``test`` says which: Welch's t-test when
+  both have two or more runs, else a t prediction test of the lone run against the other's."""
+  runs_a: int
+  runs_b: int
+  mean_a: float
+  mean_b: float
+  sd_a: float | None  # None for a recipe of one run
+  sd_b: float | None
+  diff: float
+  ci_low: float
+  ci_high: float
+  t: float
+  df: float
+  p_value: float
+  test: str
+
+  @property
+  def tested(self) -> bool:
+    """False when no recipe's runs differ at all: no spread to set the gap against."""
+    return math.isfinite(self.p_value)
+
+  def to_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+
+WELCH = "Welch"
+LONE_RUN = "one run against the other recipe's runs"
+
+
+def recipe_gap(rates_a: Sequence[float] | np.ndarray, rates_b: Sequence[float] | np.ndarray,
+               confidence: float = 0.95) -> RecipeGap:
+  """Do two recipes differ, judged by their training runs? One run's rate on many episodes
+  measures that checkpoint closely, but runs of one recipe can differ by far more than the
+  episodes' noise (docs/RESULTS.md), so the runs are the sample: Welch's t-test on their rates
+  (unequal spreads, since one recipe can be less stable than another). Each run's eval noise is
+  inside its rate. A recipe of one run has no spread of its own; it is then tested as a new
+  draw from the other recipe's runs (t prediction interval, n - 1 df), which rejects "the same
+  recipe" but sizes the gap only by assuming both spread alike. Few runs give wide intervals;
+  that width is the honest answer."""
+  from scipy.stats import t as t_dist
+  from scipy.stats import ttest_ind
+
+  a = np.asarray(rates_a, dtype=np.float64).reshape(-1)
+  b = np.asarray(rates_b, dtype=np.float64).reshape(-1)
+  if min(a.size, b.size) < 1 or max(a.size, b.size) < 2:
+    raise ValueError(f"recipe_gap: one recipe needs two or more runs to show a spread, got "
+                     f"{a.size} and {b.size}")
+  def sd(x: np.ndarray) -> float | None:
+    return float(np.std(x, ddof=1)) if x.size > 1 else None
+
+  sd_a, sd_b = sd(a), sd(b)
+  diff = float(b.mean() - a.mean())
+  base = dict(runs_a=a.size, runs_b=b.size, mean_a=float(a.mean()), mean_b=float(b.mean()),
+              sd_a=sd_a, sd_b=sd_b, diff=diff)
+  nan = float("nan")
+  if not (sd_a or sd_b):
+    return RecipeGap(**base, ci_low=nan, ci_high=nan, t=nan, df=nan, p_value=nan,
+                     test=WELCH if min(a.size, b.size) > 1 else LONE_RUN)
+  if min(a.size, b.size) > 1:
+    res = ttest_ind(b, a, equal_var=False)
+    ci = res.confidence_interval(confidence_level=confidence)
+    return RecipeGap(**base, ci_low=float(ci.low), ci_high=float(ci.high),
+                     t=float(res.statistic), df=float(res.df), p_value=float(res.pvalue),
+                     test=WELCH)
+  runs = b if a.size == 1 else a
+  se = float(np.std(runs, ddof=1)) * math.sqrt(1 + 1 / runs.size)
+  df = runs.size - 1
+  t = diff / se
+  half = float(t_dist.ppf(0.5 + confidence / 2, df)) * se
+  return RecipeGap(**base, ci_low=diff - half, ci_high=diff + half, t=t, df=float(df),
+                   p_value=float(2 * t_dist.sf(abs(t), df)), test=LONE_RUN)
