@@ -212,8 +212,38 @@ def test_recipes_set_each_recipes_runs_against_the_firsts(tmp_path, capsys):
   one = lone["recipes"][1]
   assert one["sd"] is None and one["vs_first"]["test"] == "one run against the other recipe's runs"
   g1 = recipe_gap([0.75, 0.875, 0.625], [0.375])
-  assert one["vs_first"]["p_value"] == pytest.approx(g1.p_value) and g1.df == 2
-  assert "'A (one run)' against 'B': -37.5 points" in lone["recipe_verdict"]
+  assert one["vs_first"]["p_value"] == pytest.approx(g1.p_value) and one["vs_first"]["df"] == 2
+  assert lone["recipe_verdict"].startswith(
+      f"'A (one run)' against 'B': -37.5 points, 95% CI [{100 * g1.ci_low:+.1f}, "
+      f"{100 * g1.ci_high:+.1f}] if both spread alike (t = {g1.t:.2f} on 2 df, p = "
+      f"{g1.p_value:.2g}): the one run of 'A (one run)' could be a run of 'B': not told apart.")
+  # only the note of the test that ran: no Welch line here
   assert lone["recipe_verdict"].endswith(compare.LONE_RUN_NOTE)
+  assert compare.RUNS_ARE_THE_SAMPLE not in lone["recipe_verdict"]
   assert "(one run)" in lone["recipe_table"].splitlines()[-1]
   assert (tmp_path / "lone" / "recipes.png").is_file()
+  # the lone run listed first, and far enough out to be no run of the other recipe
+  zero = write(tmp_path / "z0", records("z0", [0] * 8))
+  first = compare.main([zero, dirs["b0"], dirs["b1"], dirs["b2"],
+                        "--recipes", "Z", "B", "B", "B"])
+  gz = recipe_gap([0.0], [0.75, 0.875, 0.625])
+  assert gz.p_value < 0.05 and first["recipes"][0]["sd"] is None
+  assert first["recipe_verdict"].startswith("'B' against 'Z': +75.0 points")
+  assert ": the one run of 'Z' is no run of 'B', so the recipes differ." in first["recipe_verdict"]
+
+  # each recipe's runs alike: no spread, so no test, and the JSON holds None, not NaN
+  flat = {k: write(tmp_path / k, records(k, v)) for k, v in {
+      "f0": [1, 1, 0, 0] * 2, "f1": [1, 1, 0, 0] * 2, "g0": [1, 1, 1, 0] * 2,
+      "g1": [1, 1, 1, 0] * 2}.items()}
+  doc_flat = compare.main([*flat.values(), "--recipes", "F", "F", "G", "G",
+                           "--out", str(tmp_path / "flat")])
+  assert doc_flat["recipe_verdict"] == ("'G' against 'F': +25.0 points, not tested (each "
+                                        "recipe's runs score alike: no spread to test against).")
+  assert "+25.0 (not tested)" in doc_flat["recipe_table"]
+  saved = json.loads((tmp_path / "flat" / "compare.json").read_text())
+  assert saved["recipes"][1]["vs_first"]["p_value"] is None
+  assert "NaN" not in (tmp_path / "flat" / "compare.json").read_text()
+
+  # --recipes' labels stay labels even when they name eval dirs, as --names' do
+  a, b = dirs["a0"], dirs["b0"]
+  assert compare.evals_first(["--recipes", a, b, a, b]) == [a, b, "--recipes", a, b]

@@ -421,7 +421,7 @@ def test_recipe_note_sets_each_group_against_the_first(tmp_path):
     d = _eval_csv(tmp_path / name, name, successes, range(len(successes)), seed=1)
     return {"variant": name, "group": group, "eval": {"dir": d}}
 
-  rows = [eval_dir("plain", [1, 0, 1, 0], ""),
+  rows = [eval_dir("plain", [1, 0, 1, 0], ""), eval_dir("plain again", [0, 0, 1, 0], ""),
           eval_dir("p0", [1, 1, 0, 0], "plain demos"), eval_dir("p1", [1, 0, 0, 0], "plain demos"),
           eval_dir("d0", [1, 1, 1, 1], "DART"), eval_dir("d1", [1, 1, 1, 0], "DART"),
           eval_dir("lone", [1, 1, 1, 1], "one run")]
@@ -431,7 +431,8 @@ def test_recipe_note_sets_each_group_against_the_first(tmp_path):
   assert [r["recipe"] for r in recipes] == ["plain demos", "DART"]  # no "one run", no ungrouped
   assert recipes[1]["vs_first"]["p_value"] == pytest.approx(gap.p_value)
   assert "'DART' against 'plain demos': +50.0 points" in note
-  assert F.recipe_notes(rows[:3]) == ("", None)  # one group of runs: nothing to compare
+  assert recipes[0]["runs"] == ["p0", "p1"]  # two ungrouped variants are no recipe either
+  assert F.recipe_notes(rows[:4]) == ("", None)  # one group of runs: nothing to compare
   rows.append({"variant": "gone", "group": "DART", "eval": {"dir": str(tmp_path / "gone")}})
   note, recipes = F.recipe_notes(rows)
   assert note.startswith("Recipes not compared (train.compare: ") and recipes is None

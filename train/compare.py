@@ -62,8 +62,8 @@ RUNS_ARE_THE_SAMPLE = (
     "runs can show.")
 # A lone run has no spread of its own: it is tested as a new run of the other recipe.
 LONE_RUN_NOTE = (
-    "A recipe of one run is tested as a new run of the other (t prediction interval): that "
-    "rejects \"the same recipe\", but its interval for the gap assumes both recipes spread "
+    "A recipe of one run is tested as a new run of the other (t prediction interval): a small "
+    "p rejects \"the same recipe\", but the interval for the gap assumes both recipes spread "
     "alike, which only repeats of the lone run can show.")
 
 
@@ -91,14 +91,14 @@ def recipe_groups(names: Sequence[str], recipes: Sequence[str], where: str) -> d
 
 def recipe_comparison(names: Sequence[str], groups: dict[str, list[int]],
                       rates: np.ndarray) -> tuple[list[dict[str, Any]], str, str]:
-  """Each recipe's runs, mean and sd, and each later recipe's gap to the first (Welch): the
-  rows, a markdown table and one sentence per later recipe."""
-  from mjx_octo.evaluation.stats import LONE_RUN, recipe_gap
+  """Each recipe's runs, mean and sd, and each later recipe's gap to the first (Welch, or a lone
+  run's t prediction test): the rows, a markdown table and one sentence per later recipe."""
+  from mjx_octo.evaluation.stats import LONE_RUN, WELCH, recipe_gap
   from mjx_octo.evaluation.tables import markdown_table
 
   labels = list(groups)
   first = rates[groups[labels[0]]]
-  rows, lines, lone_run_used = [], [], False
+  rows, lines, used = [], [], set()
   for label in labels:
     r = rates[groups[label]]
     row = {"recipe": label, "runs": [names[i] for i in groups[label]], "rates": r.tolist(),
@@ -107,12 +107,14 @@ def recipe_comparison(names: Sequence[str], groups: dict[str, list[int]],
     if label != labels[0]:
       gap = recipe_gap(first, r)
       row["vs_first"] = {"against": labels[0], **gap.to_dict()}
-      lone = gap.test == LONE_RUN
-      lone_run_used = lone_run_used or lone
       head = f"{label!r} against {labels[0]!r}: {100 * gap.diff:+.1f} points"
       if not gap.tested:
-        lines.append(f"{head}, not tested (no run differs from another)")
-      elif lone:
+        lines.append(f"{head}, not tested (each recipe's runs score alike: no spread to test "
+                     "against)")
+        rows.append(row)
+        continue
+      used.add(gap.test)
+      if gap.test == LONE_RUN:
         lone_label, other = (label, labels[0]) if r.size == 1 else (labels[0], label)
         told = (f"the one run of {lone_label!r} is no run of {other!r}, so the recipes differ"
                 if gap.p_value < 0.05 else
@@ -130,7 +132,7 @@ def recipe_comparison(names: Sequence[str], groups: dict[str, list[int]],
   def gap_cells(v: dict[str, Any] | None) -> list[str]:
     if v is None:
       return ["—", "—"]
-    if not math.isfinite(v["p_value"]):
+    if v["p_value"] is None:
       return [f"{100 * v['diff']:+.1f} (not tested)", "—"]
     return [f"{100 * v['diff']:+.1f} [{100 * v['ci_low']:+.1f}, {100 * v['ci_high']:+.1f}]",
             fmt_p(v["p_value"]) + (" (one run)" if v["test"] == LONE_RUN else "")]
@@ -141,8 +143,9 @@ def recipe_comparison(names: Sequence[str], groups: dict[str, list[int]],
       [[r["recipe"], str(len(r["runs"])), ", ".join(f"{100 * v:.1f}%" for v in r["rates"]),
         f"{100 * r['mean']:.1f}%", "—" if r["sd"] is None else f"{100 * r['sd']:.1f}",
         *gap_cells(r["vs_first"])] for r in rows])
-  notes = RUNS_ARE_THE_SAMPLE + (" " + LONE_RUN_NOTE if lone_run_used else "")
-  return rows, table, "; ".join(lines) + ". " + notes
+  notes = [RUNS_ARE_THE_SAMPLE] if WELCH in used else []
+  notes += [LONE_RUN_NOTE] if LONE_RUN in used else []
+  return rows, table, " ".join(["; ".join(lines) + ".", *notes])
 
 
 def episodes_path(arg: str) -> Path:

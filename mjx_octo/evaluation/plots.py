@@ -110,16 +110,19 @@ def recipe_runs(recipes: Sequence[Mapping], path: str | os.PathLike,
     ax.scatter(i + offsets, rates, s=28, color="tab:blue", zorder=3,
                label="one training run" if i == 0 else None)
     mean = 100 * r["mean"]
-    sd = 0.0 if r.get("sd") is None else 100 * r["sd"]  # one run: no spread to draw
-    ax.errorbar([i + 0.3], [mean], yerr=[[sd], [sd]], fmt="_", markersize=16, capsize=4,
-                color="black", label="mean ± sd between runs" if i == 0 else None)
+    if r.get("sd") is not None:  # one run has no spread to draw
+      ax.errorbar([i + 0.3], [mean], yerr=[[100 * r["sd"]], [100 * r["sd"]]], fmt="_",
+                  markersize=16, capsize=4, color="black", label="mean ± sd between runs")
     ax.annotate(f"{mean:.1f}%", (i + 0.38, mean), fontsize=8, va="center")
   ax.set_xticks(range(len(recipes)))
-  ax.set_xticklabels([f"{r['recipe']}\n({len(r['rates'])} runs)" for r in recipes], fontsize=8)
+  ax.set_xticklabels([f"{r['recipe']}\n({len(r['rates'])} run{'s' if len(r['rates']) > 1 else ''})"
+                      for r in recipes], fontsize=8)
   ax.set_xlim(-0.5, len(recipes) - 0.2)
   ax.set_ylim(-2, 102)
   ax.set_ylabel("success on the shared episodes (%)")
   ax.grid(axis="y", alpha=0.3)
-  ax.legend(fontsize=8, loc="lower right")
+  handles, labels = ax.get_legend_handles_labels()
+  unique = dict(zip(labels, handles))  # one entry per kind, however many recipes drew it
+  ax.legend(unique.values(), unique.keys(), fontsize=8, loc="lower right")
   ax.set_title(title, fontsize=10)
   return _save(fig, path)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -228,11 +229,13 @@ class RecipeGap:
 
   @property
   def tested(self) -> bool:
-    """False when no recipe's runs differ at all: no spread to set the gap against."""
+    """False when each recipe's runs score alike: no spread to set the gap against."""
     return math.isfinite(self.p_value)
 
   def to_dict(self) -> dict:
-    return dataclasses.asdict(self)
+    """Untested fields as None, not NaN, which strict JSON readers refuse."""
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in dataclasses.asdict(self).items()}
 
 
 WELCH = "Welch"
@@ -269,7 +272,9 @@ def recipe_gap(rates_a: Sequence[float] | np.ndarray, rates_b: Sequence[float] |
     return RecipeGap(**base, ci_low=nan, ci_high=nan, t=nan, df=nan, p_value=nan,
                      test=WELCH if min(a.size, b.size) > 1 else LONE_RUN)
   if min(a.size, b.size) > 1:
-    res = ttest_ind(b, a, equal_var=False)
+    with warnings.catch_warnings():  # one recipe at zero spread: scipy warns, the result holds
+      warnings.simplefilter("ignore", RuntimeWarning)
+      res = ttest_ind(b, a, equal_var=False)
     ci = res.confidence_interval(confidence_level=confidence)
     return RecipeGap(**base, ci_low=float(ci.low), ci_high=float(ci.high),
                      t=float(res.statistic), df=float(res.df), p_value=float(res.pvalue),
