@@ -249,8 +249,8 @@ def recipe_gap(rates_a: Sequence[float] | np.ndarray, rates_b: Sequence[float] |
   episodes' noise (docs/RESULTS.md), so the runs are the sample: Welch's t-test on their rates
   (unequal spreads, since one recipe can be less stable than another). Each run's eval noise is
   inside its rate. A recipe of one run has no spread of its own; it is then tested as a new
-  draw from the other recipe's runs (t prediction interval, n - 1 df), which rejects "the same
-  recipe" but sizes the gap only by assuming both spread alike. Few runs give wide intervals;
+  draw from the other recipe's runs (t prediction interval, n - 1 df): a small p rejects "the
+  same recipe", but the gap is sized only by assuming both spread alike. Few runs give wide intervals;
   that width is the honest answer."""
   from scipy.stats import t as t_dist
   from scipy.stats import ttest_ind
@@ -260,6 +260,7 @@ def recipe_gap(rates_a: Sequence[float] | np.ndarray, rates_b: Sequence[float] |
   if min(a.size, b.size) < 1 or max(a.size, b.size) < 2:
     raise ValueError(f"recipe_gap: one recipe needs two or more runs to show a spread, got "
                      f"{a.size} and {b.size}")
+
   def sd(x: np.ndarray) -> float | None:
     return float(np.std(x, ddof=1)) if x.size > 1 else None
 
