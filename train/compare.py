@@ -67,11 +67,11 @@ LONE_RUN_NOTE = (
     "alike, which only repeats of the lone run can show.")
 
 
-def recipe_groups(names: Sequence[str], recipes: Sequence[str], where: str) -> dict[str, list[int]]:
+def recipe_groups(num_evals: int, recipes: Sequence[str], where: str) -> dict[str, list[int]]:
   """Eval indices per recipe label, in order of first appearance. Each later recipe is set
   against the first, so of each such pair one needs two or more runs, to show a spread."""
-  if len(recipes) != len(names):
-    raise SystemExit(f"{where}: --recipes takes one recipe label per eval ({len(names)}; got "
+  if len(recipes) != num_evals:
+    raise SystemExit(f"{where}: --recipes takes one recipe label per eval ({num_evals}; got "
                      f"{len(recipes)})")
   groups: dict[str, list[int]] = {}
   for i, label in enumerate(recipes):
@@ -263,13 +263,12 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
   if cfg.names and len(cfg.names) != len(cfg.evals):
     raise SystemExit(f"train.compare: --names takes one label per eval ({len(cfg.evals)}; got "
                      f"{len(cfg.names)})")
-  if cfg.recipes:
-    recipe_groups(cfg.evals, cfg.recipes, "train.compare")
+  groups = recipe_groups(len(cfg.evals), cfg.recipes, "train.compare") if cfg.recipes else None
   for flag, edges in (("--distance-bins", cfg.distance_bins), ("--height-bins", cfg.height_bins)):
     if not all(math.isfinite(e) and e > 0 for e in edges):
       raise SystemExit(f"train.compare: {flag} must be > 0 m (got {edges})")
   if len(cfg.evals) > 2:
-    return run_many(cfg)
+    return run_many(cfg, groups)
   (pa, a, name_a), (pb, b, name_b) = load(cfg.evals[0]), load(cfg.evals[1])
   name_a, name_b = cfg.names or (name_a, name_b)
   ia, ib = pair(a, b, pa, pb, cfg.common_only)
@@ -324,8 +323,9 @@ def shared_successes(loaded: Sequence[tuple[Path, dict[str, np.ndarray], str]],
   return ia, x
 
 
-def run_many(cfg: CompareConfig) -> dict[str, Any]:
-  """k >= 3 evals on the episodes all of them hold: each one's rate, and Cochran's Q."""
+def run_many(cfg: CompareConfig, groups: dict[str, list[int]] | None = None) -> dict[str, Any]:
+  """k >= 3 evals on the episodes all of them hold: each one's rate, and Cochran's Q; with
+  ``groups`` (eval indices per recipe, from ``recipe_groups``), the recipes' test too."""
   from mjx_octo.evaluation.stats import cochran_q, rate_spread
   from mjx_octo.evaluation.tables import markdown_table
 
@@ -370,14 +370,13 @@ def run_many(cfg: CompareConfig) -> dict[str, Any]:
         *(f"{l}: `{pj}`  " for l, (pj, _, _) in zip(letters, loaded)), "", table, "",
         verdict + ".", ""]
   text = f"{legend}\n\n{table}\n\n{verdict}"
-  if cfg.recipes:
-    groups = recipe_groups(names, cfg.recipes, "train.compare")
+  if groups:
     doc["recipes"], doc["recipe_table"], doc["recipe_verdict"] = recipe_comparison(
         names, groups, rates)
     md += ["## Recipes", "", doc["recipe_table"], "", doc["recipe_verdict"], ""]
     text += f"\n\n{doc['recipe_table']}\n\n{doc['recipe_verdict']}"
   if cfg.out:
-    if cfg.recipes:
+    if groups:
       from mjx_octo.evaluation.plots import recipe_runs
       doc["recipe_plot"] = recipe_runs(doc["recipes"], Path(cfg.out) / "recipes.png").name
       md += [f"![runs by recipe]({doc['recipe_plot']})", ""]

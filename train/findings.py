@@ -659,6 +659,15 @@ def paired_notes(rows: list[dict[str, Any]]) -> str:
           + (" " + CHECKPOINTS_NOT_RECIPES if paired_any else ""))
 
 
+def repeat_groups(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
+  """The rows of each ``group`` with two or more runs (a recipe's repeats), in row order."""
+  groups: dict[str, list[Mapping[str, Any]]] = {}
+  for r in rows:
+    if r.get("group"):
+      groups.setdefault(r["group"], []).append(r)
+  return {name: runs for name, runs in groups.items() if len(runs) >= 2}
+
+
 def spread_notes(rows: list[dict[str, Any]]) -> str:
   """For each group of repeats (variants sharing a ``group``: one recipe, other training seeds),
   their success on the episodes all of them ran, and whether the runs differ by more than their
@@ -668,14 +677,8 @@ def spread_notes(rows: list[dict[str, Any]]) -> str:
                                          rate_spread)
   from train.compare import load, shared_successes
 
-  groups: dict[str, list[dict[str, Any]]] = {}
-  for r in rows:
-    if r.get("group"):
-      groups.setdefault(r["group"], []).append(r)
   notes = []
-  for name, runs in groups.items():
-    if len(runs) < 2:
-      continue
+  for name, runs in repeat_groups(rows).items():
     try:  # a note: never lose the finished run's report over it
       _, x = shared_successes([load(r["eval"]["dir"]) for r in runs], common_only=True)
     except SystemExit as e:
@@ -710,22 +713,20 @@ def recipe_notes(rows: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]] 
   ``train.compare --recipes``): the note, and the rows for findings.json (None if no test)."""
   from train.compare import load, recipe_comparison, shared_successes
 
-  runs = [r for r in rows if r.get("group")]
-  counts: dict[str, int] = {}
-  for r in runs:
-    counts[r["group"]] = counts.get(r["group"], 0) + 1
-  runs = [r for r in runs if counts[r["group"]] >= 2]
-  if len({r["group"] for r in runs}) < 2:
+  repeats = repeat_groups(rows)
+  if len(repeats) < 2:
     return "", None
+  runs = [r for group in repeats.values() for r in group]
   try:  # a note: never lose the finished run's report over it
     _, x = shared_successes([load(r["eval"]["dir"]) for r in runs], common_only=True)
   except SystemExit as e:
     return f"Recipes not compared ({e}).", None
   if not len(x):
     return "Recipes not compared (their runs share no episode).", None
-  groups: dict[str, list[int]] = {}
-  for i, r in enumerate(runs):
-    groups.setdefault(r["group"], []).append(i)
+  groups, start = {}, 0  # each group's indices into runs
+  for name, group in repeats.items():
+    groups[name] = list(range(start, start + len(group)))
+    start += len(group)
   recipes, table, verdict = recipe_comparison([r["variant"] for r in runs], groups, x.mean(axis=0))
   return f"Recipes, on the {len(x)} episodes all their runs ran:\n\n{table}\n\n{verdict}", recipes
 
@@ -804,8 +805,9 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
          "plot": png.name if png else None, "config": to_dict(cfg),
          "teacher": teacher_dir(cfg), "device": device, "date": date, "wall_s": wall_s}
   write_json(out / "findings.json", doc)
-  print(f"\n[findings] wrote {out}/: FINDINGS.md, findings.json"
-        f"{', ' + png.name if png else ''}{', ' + recipes_png.name if recipes_png else ''}; per variant: <variant>/ft, <variant>/eval; demos/")
+  plots_written = "".join(f", {p.name}" for p in (png, recipes_png) if p is not None)
+  print(f"\n[findings] wrote {out}/: FINDINGS.md, findings.json{plots_written}; per variant: "
+        "<variant>/ft, <variant>/eval; demos/")
   print(f"\n{cfg.title or 'Findings'}: {scale}\n")
   if paired:
     print(paired + "\n")
