@@ -26,6 +26,11 @@ PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding
 # ------------------------------------------------------------------ flags
 
 
+def _value(args, flag, default=None):
+  """The value a stage's argument list gives ``flag``, or ``default`` where it has none."""
+  return args[args.index(flag) + 1] if flag in args else default
+
+
 def test_flags_lists_bools_nested_none():
   flags = F.to_flags({"cameras": ["primary"], "remat": True, "bf16": False,
                       "optim": {"lr": 1e-4, "frozen_keys": []},
@@ -101,12 +106,12 @@ def test_plan_from_a_preset_file(tmp_path):
   assert dirs[0].name.startswith("n5_stoch_seed0_") and dirs[2].name.startswith("n5_det_seed0_")
   for s in steps:  # every variant: the same eval seeds and episode count
     a = s["eval_args"]
-    assert a[a.index("--seeds") + 1] == "3,4" and a[a.index("--num-envs") + 1] == "8"
-    assert a[a.index("--checkpoint") + 1] == str(s["ft_dir"] / "export")
+    assert _value(a, "--seeds") == "3,4" and _value(a, "--num-envs") == "8"
+    assert _value(a, "--checkpoint") == str(s["ft_dir"] / "export")
     f = s["ft_args"]
-    assert f[f.index("--num-steps") + 1] == "11" and f[f.index("--num-envs") + 1] == "0"
-    assert f[f.index("--log-every") + 1] == "7"
-    assert f[f.index("--dataset") + 1] == str(s["demos_dir"])
+    assert _value(f, "--num-steps") == "11" and _value(f, "--num-envs") == "0"
+    assert _value(f, "--log-every") == "7"
+    assert _value(f, "--dataset") == str(s["demos_dir"])
   assert steps[1]["ft_args"][-2:] == ["--cameras", "primary"]
   assert "--actions-per-chunk" in steps[3]["eval_args"]
   # errors name the preset file; bad values fail in the dry parse, before anything runs
@@ -158,14 +163,9 @@ def test_plan_val_episodes_share_one_held_out_dataset(tmp_path):
   assert val["dir"] not in {s["demos_dir"] for s in steps}
   for s in steps:
     f = s["ft_args"]
-    assert f[f.index("--val-dataset") + 1] == str(val["dir"])
+    assert _value(f, "--val-dataset") == str(val["dir"])
   cfg = dataclasses.replace(cli(F.FindingsConfig, base), variants=tuple(variants))
   assert all(s["val"] is None and "--val-dataset" not in s["ft_args"] for s in F.plan(cfg))
-
-
-def _value(args, flag, default=None):
-  """The value a stage's argument list gives ``flag``, or ``default`` where it has none."""
-  return args[args.index(flag) + 1] if flag in args else default
 
 
 @pytest.mark.parametrize("name", PRESETS)

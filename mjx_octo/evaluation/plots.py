@@ -20,8 +20,12 @@ def _save(fig, path: str | os.PathLike) -> Path:
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-  fig.savefig(tmp, format="png")
-  os.replace(tmp, path)
+  try:
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, path)
+  except BaseException:
+    tmp.unlink(missing_ok=True)
+    raise
   return path
 
 
