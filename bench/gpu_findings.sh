@@ -11,6 +11,8 @@
 # call (DEADLINE=220) then reran the eval (142-155 s), which now keeps the seeds the first finished.
 # With 3000 demos (40 s to collect) the first call stopped at step 24,700 of 25K; the second
 # (DEADLINE=230) resumed it and ran the eval in 203 s. 40K steps took 542 s, then 331 s.
+# One DART variant at 25K (2026-12-23, H100): 548.7 s (training done, eval cut after its first
+# seed), then 108.4 s with DEADLINE=230.
 # The device run adds only operational settings to the preset (fused steps, plain log lines,
 # sparser checkpoints); they do not change training (tests/test_finetune_resume.py), though
 # --log-every sets the span each logged loss is the mean of (the table's final train loss).
