@@ -12,7 +12,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, Sequence, TypeVar
+from typing import Any, Callable, Sequence, TypeVar
 
 T = TypeVar("T")
 
@@ -102,17 +102,26 @@ def to_dict(cfg: Any) -> dict[str, Any]:
   return dataclasses.asdict(cfg)
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-  """Temp file then rename, so a reader (or a run cut short mid-write) never sees half a file."""
+def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
+  """``write(tmp)`` to a temp file beside ``path``, then rename, so a reader (or a run cut short
+  mid-write) never sees half a file; a failed write leaves neither file nor temp behind. The temp
+  keeps the suffix, for writers that go by it."""
+  import uuid
+
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}{path.suffix}")
   try:
-    tmp.write_text(text, encoding="utf-8")
+    write(tmp)
     os.replace(tmp, path)
   except BaseException:
     tmp.unlink(missing_ok=True)
     raise
+  return path
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+  write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

@@ -17,16 +17,8 @@ def _figure(w: float = 6.0, h: float = 4.0):
 
 
 def _save(fig, path: str | os.PathLike) -> Path:
-  path = Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-  try:
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
-  except BaseException:
-    tmp.unlink(missing_ok=True)
-    raise
-  return path
+  from mjx_octo.config import write_atomic
+  return write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
 def steps_histogram(steps_by_policy: Mapping[str, np.ndarray], path: str | os.PathLike,

@@ -105,10 +105,9 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int 
       tmp.unlink(missing_ok=True)
       print(f"[video] MP4 failed ({type(e).__name__}: {e}); writing GIF instead")
       path = path.with_suffix(".gif")
-  tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-  imageio.mimsave(tmp, [f[::2, ::2] for f in frames], format="GIF", duration=1000 / fps, loop=0)
-  os.replace(tmp, path)
-  return path
+  from mjx_octo.config import write_atomic
+  return write_atomic(path, lambda tmp: imageio.mimsave(tmp, [f[::2, ::2] for f in frames],
+                                                        format="GIF", duration=1000 / fps, loop=0))
 
 
 def write_episodes_video(path: str | os.PathLike, results: Sequence[Any], renderer: Any,

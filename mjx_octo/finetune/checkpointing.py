@@ -185,19 +185,13 @@ FROZEN_FILE = "frozen.msgpack"
 
 def write_frozen(directory: str | Path, frozen: Any) -> Path | None:
   """The frozen params (T5), once per run: train checkpoints leave them out."""
-  import os
-
   import flax.serialization
 
   if not jax.tree.leaves(frozen):
     return None
-  path = Path(directory) / FROZEN_FILE
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_bytes(flax.serialization.msgpack_serialize(jax.tree.map(np.asarray,
-                                                                    jax.device_get(frozen))))
-  os.replace(tmp, path)
-  return path
+  from mjx_octo.config import write_atomic
+  data = flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, jax.device_get(frozen)))
+  return write_atomic(Path(directory) / FROZEN_FILE, lambda tmp: tmp.write_bytes(data))
 
 
 def read_frozen(directory: str | Path) -> dict[str, Any] | None:

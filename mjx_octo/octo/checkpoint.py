@@ -150,9 +150,8 @@ def _metadata(params: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-  tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-  tmp.write_bytes(data)
-  os.replace(tmp, path)
+  from mjx_octo.config import write_atomic
+  write_atomic(path, lambda tmp: tmp.write_bytes(data))
 
 
 def _jsonable(tree: Any) -> Any:
