@@ -711,7 +711,7 @@ def recipe_notes(rows: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]] 
   """With two or more groups of two or more runs, each later group's mean success against the
   first's on the episodes all their runs ran, with Welch's t-test on the runs' rates (as
   ``train.compare --recipes``): the note, and the rows for findings.json (None if no test)."""
-  from train.compare import load, recipe_comparison, shared_successes
+  from train.compare import load, recipe_comparison, recipe_groups, shared_successes
 
   repeats = repeat_groups(rows)
   if len(repeats) < 2:
@@ -723,10 +723,7 @@ def recipe_notes(rows: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]] 
     return f"Recipes not compared ({e}).", None
   if not len(x):
     return "Recipes not compared (their runs share no episode).", None
-  groups, start = {}, 0  # each group's indices into runs
-  for name, group in repeats.items():
-    groups[name] = list(range(start, start + len(group)))
-    start += len(group)
+  groups = recipe_groups(len(runs), [r["group"] for r in runs], "train.findings")
   recipes, table, verdict = recipe_comparison([r["variant"] for r in runs], groups, x.mean(axis=0))
   return f"Recipes, on the {len(x)} episodes all their runs ran:\n\n{table}\n\n{verdict}", recipes
 

@@ -106,19 +106,20 @@ def seed_path(out: Path, seed: int, checkpoint_step: int | None) -> Path:
 
 def save(out: Path, result: EpisodeResults, fp: Mapping[str, Any]) -> Path:
   """Write one seed's results atomically; what the policy saw (``frames``) is not kept."""
-  path = seed_path(out, result.seed, result.checkpoint_step)
-  path.parent.mkdir(parents=True, exist_ok=True)
+  from mjx_octo.config import write_atomic
+
   meta = {"fingerprint": fp, "policy": result.policy, "seed": int(result.seed),
           "wall_s": float(result.wall_s), "num_steps_run": int(result.num_steps_run),
           "checkpoint_step": result.checkpoint_step}
   arrays = {k: getattr(result, k) for k in _ARRAYS if getattr(result, k) is not None}
-  tmp = path.with_name(path.name + ".tmp")
-  with open(tmp, "wb") as f:
-    np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
-  return path
+
+  def write(tmp: Path) -> None:
+    with open(tmp, "wb") as f:
+      np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+      f.flush()
+      os.fsync(f.fileno())
+
+  return write_atomic(seed_path(out, result.seed, result.checkpoint_step), write)
 
 
 def save_or_warn(out: Path, result: EpisodeResults, fp: Mapping[str, Any]) -> None:

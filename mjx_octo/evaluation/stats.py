@@ -250,8 +250,8 @@ def recipe_gap(rates_a: Sequence[float] | np.ndarray, rates_b: Sequence[float] |
   (unequal spreads, since one recipe can be less stable than another). Each run's eval noise is
   inside its rate. A recipe of one run has no spread of its own; it is then tested as a new
   draw from the other recipe's runs (t prediction interval, n - 1 df): a small p rejects "the
-  same recipe", but the gap is sized only by assuming both spread alike. Few runs give wide intervals;
-  that width is the honest answer."""
+  same recipe", but the gap is sized only by assuming both spread alike. Few runs give wide
+  intervals; that width is the honest answer."""
   from scipy.stats import t as t_dist
   from scipy.stats import ttest_ind
 

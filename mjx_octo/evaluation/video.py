@@ -85,27 +85,27 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int 
   """Write MP4 (libx264); on any ffmpeg failure write a GIF beside it. Returns the file written."""
   import imageio.v2 as imageio
 
+  from mjx_octo.config import write_atomic
+
   frames = list(frames)
   if not frames:
     raise ValueError(f"write_video({path}): no frames")
   path = Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
+
+  def write_mp4(tmp: Path) -> None:
+    with warnings.catch_warnings():  # ffmpeg is started with fork+exec: JAX's warning is moot
+      warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+      with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                              quality=7, pixelformat="yuv420p", macro_block_size=16) as w:
+        for f in frames:
+          w.append_data(f)
+
   if path.suffix.lower() == ".mp4":
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.mp4")
     try:
-      with warnings.catch_warnings():  # ffmpeg is started with fork+exec: JAX's warning is moot
-        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-        with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
-                                quality=7, pixelformat="yuv420p", macro_block_size=16) as w:
-          for f in frames:
-            w.append_data(f)
-      os.replace(tmp, path)
-      return path
+      return write_atomic(path, write_mp4)
     except Exception as e:  # noqa: BLE001 - ffmpeg missing or broken: fall back to GIF
-      tmp.unlink(missing_ok=True)
       print(f"[video] MP4 failed ({type(e).__name__}: {e}); writing GIF instead")
       path = path.with_suffix(".gif")
-  from mjx_octo.config import write_atomic
   return write_atomic(path, lambda tmp: imageio.mimsave(tmp, [f[::2, ::2] for f in frames],
                                                         format="GIF", duration=1000 / fps, loop=0))
 
