@@ -39,6 +39,19 @@ stage octo_b256 220 python3 bench/bench_octo.py --presets octo_base --train-batc
 stage octo_attn 330 python3 bench/bench_octo.py --presets octo_base --time-budget-s 260 \
   --rows train:256:bf16:cudnn,train:256:bf16:cudnn:remat,train:256:bf16:xla:remat,\
 train:256:bf16:einsum:remat,train:256:bf16:xla --out "$R/bench_octo_attn.json"
+# issue 4's what-is-left: which lines of the model the b256 step's memory-bound kernels (transposes,
+# reductions, convert-multiply: ~29% of the H100's step, 2026-12-23) come from. One cuDNN row with
+# XLA's optimised HLO dumped and a profile, then bench/hlo_fusions.py joins the two by fusion name.
+# Alone:  ONLY=octo_hlo,hlo_join DEADLINE=300 bash bench/gpu_rest.sh
+HLO_DUMP=${BENCH_TMP:-/tmp}/octo_hlo_dump HLO_PROF=${BENCH_TMP:-/tmp}/octo_hlo_profile
+rm -rf "$HLO_DUMP" "$HLO_PROF"
+stage octo_hlo 200 env XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$HLO_DUMP --xla_dump_hlo_as_text \
+--xla_dump_hlo_module_re=jit_step" python3 bench/bench_octo.py --presets octo_base \
+  --rows train:256:bf16:cudnn --profile-dir "$HLO_PROF" --out "$R/bench_octo_hlo.json"
+stage hlo_join 60 python3 bench/hlo_fusions.py "$HLO_DUMP" "$HLO_PROF" --top 40 \
+  --out "$R/hlo_fusions.json"
+for f in "$HLO_DUMP"/*jit_step*after_optimizations.txt; do  # the HLO itself, for a later look
+  [ -f "$f" ] && gzip -c "$f" > "$R/$(basename "$f").gz"; done; pack
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
@@ -53,5 +66,5 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in init ft_bench octo_b256 octo_attn render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
+for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
   2>/dev/null | cut -c1-220; done
