@@ -50,8 +50,11 @@ stage octo_hlo 200 env XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$HLO_DUMP --xla_d
   --rows train:256:bf16:cudnn --profile-dir "$HLO_PROF" --out "$R/bench_octo_hlo.json"
 stage hlo_join 60 python3 bench/hlo_fusions.py "$HLO_DUMP" "$HLO_PROF" --top 40 \
   --out "$R/hlo_fusions.json"
-for f in "$HLO_DUMP"/*jit_step*after_optimizations.txt; do  # the HLO itself, for a later look
-  [ -f "$f" ] && gzip -c "$f" > "$R/$(basename "$f").gz"; done; pack
+# the HLO and the trace themselves, so hlo_fusions.py can run here later if hlo_join had no time
+for f in "$HLO_DUMP"/*jit_step*after_optimizations.txt; do
+  [ -f "$f" ] && gzip -c "$f" > "$R/$(basename "$f").gz"; done
+find "$HLO_PROF" -name perfetto_trace.json.gz -exec cp {} "$R/octo_hlo_perfetto_trace.json.gz" \; \
+  2>/dev/null; pack
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json

@@ -7,6 +7,8 @@ fusion there carries the ``op_name`` and ``source_file:source_line`` metadata of
 fused, so each kernel's time can be charged to the code that made it.
 
   python bench/hlo_fusions.py DUMP_DIR PROFILE_DIR [--steps 3] [--top 25] [--out f.json]
+
+DUMP_DIR may hold the text gzipped (``gpu_rest.sh`` packs it so); PROFILE_DIR may be the trace.
 """
 
 from __future__ import annotations
@@ -123,7 +125,8 @@ def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
 
 def find_module(dump_dir: str | Path, pattern: str) -> Path:
   """The optimised HLO of the biggest module whose file name matches ``pattern``."""
-  files = [p for p in Path(dump_dir).rglob("*after_optimizations.txt") if re.search(pattern, p.name)]
+  files = [p for p in Path(dump_dir).rglob("*after_optimizations.txt*")
+           if p.name.endswith((".txt", ".txt.gz")) and re.search(pattern, p.name)]
   if not files:
     raise FileNotFoundError(f"{dump_dir}: no *after_optimizations.txt matching {pattern!r} (was "
                             "XLA_FLAGS=--xla_dump_to=DIR --xla_dump_hlo_as_text set?)")
@@ -198,7 +201,8 @@ def main(argv: Optional[list[str]] = None) -> dict:
   ap.add_argument("--out", default=None)
   args = ap.parse_args(argv)
   module = find_module(args.dump_dir, args.module_re)
-  fusions = parse_hlo(module.read_text())
+  fusions = parse_hlo(gzip.open(module, "rt").read() if module.suffix == ".gz"
+                      else module.read_text())
   times = kernel_times(args.profile_dir)
   rows = join(fusions, times, args.steps)
   total = sum(r["ms_per_step"] for r in rows)

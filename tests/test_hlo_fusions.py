@@ -81,7 +81,8 @@ def _trace(path: Path) -> Path:
 def test_fusions_joined_to_kernels_and_charged_to_our_line(tmp_path):
   dump = tmp_path / "dump"
   dump.mkdir()
-  (dump / "module_0007.jit_step.sm_9.0_gpu_after_optimizations.txt").write_text(HLO)
+  with gzip.open(dump / "module_0007.jit_step.sm_9.0_gpu_after_optimizations.txt.gz", "wt") as f:
+    f.write(HLO)  # as gpu_rest.sh packs it
   (dump / "module_0001.jit_other.sm_9.0_gpu_after_optimizations.txt").write_text("HloModule x\n")
   out = tmp_path / "f.json"
   result = hlo_fusions.main([str(dump), str(_trace(tmp_path / "prof")), "--steps", "2",
