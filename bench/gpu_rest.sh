@@ -47,14 +47,18 @@ HLO_DUMP=${BENCH_TMP:-/tmp}/octo_hlo_dump HLO_PROF=${BENCH_TMP:-/tmp}/octo_hlo_p
 rm -rf "$HLO_DUMP" "$HLO_PROF"
 stage octo_hlo 200 env XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$HLO_DUMP --xla_dump_hlo_as_text \
 --xla_dump_hlo_module_re=jit_step" python3 bench/bench_octo.py --presets octo_base \
-  --rows train:256:bf16:cudnn --profile-dir "$HLO_PROF" --out "$R/bench_octo_hlo.json"
-stage hlo_join 60 python3 bench/hlo_fusions.py "$HLO_DUMP" "$HLO_PROF" --top 40 \
+  --rows train:256:bf16:cudnn --profile-dir "$HLO_PROF" --profile-steps 3 \
+  --out "$R/bench_octo_hlo.json"
+stage hlo_join 60 python3 bench/hlo_fusions.py "$HLO_DUMP" "$HLO_PROF" --steps 3 --top 40 \
   --out "$R/hlo_fusions.json"
-# the HLO and the trace themselves, so hlo_fusions.py can run here later if hlo_join had no time
+# the HLO and the trace themselves, so hlo_fusions.py can run here later if hlo_join had no time;
+# in their own $OUT/octo_hlo.tgz, so they cannot push the run's pack past what comes back
+K=${BENCH_TMP:-/tmp}/octo_hlo_keep
+rm -rf "$K" && mkdir -p "$K"
 for f in "$HLO_DUMP"/*jit_step*after_optimizations.txt; do
-  [ -f "$f" ] && gzip -c "$f" > "$R/$(basename "$f").gz"; done
-find "$HLO_PROF" -name perfetto_trace.json.gz -exec cp {} "$R/octo_hlo_perfetto_trace.json.gz" \; \
-  2>/dev/null; pack
+  [ -f "$f" ] && gzip -c "$f" > "$K/$(basename "$f").gz"; done
+find "$HLO_PROF" -name perfetto_trace.json.gz -exec cp {} "$K/" \; 2>/dev/null
+[ -n "$(ls -A "$K")" ] && tar czf "$OUT/octo_hlo.tgz" -C "$K" .
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json

@@ -25,7 +25,8 @@ from typing import Any, Iterable, Optional
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trace_summary import _kernel_lanes, _names, find_trace  # noqa: E402
 
-_COMP = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*(?:\([^)]*\)\s*->\s*.*)?\{\s*$")
+# a computation's header; its parameters may be tuples, so the brackets are matched greedily
+_COMP = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*(?:\(.*\)\s*->.*)?\{\s*$")
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*?)\s+([\w\-]+)\(")
 _CALLS = re.compile(r"calls=%?([\w.\-]+)")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
@@ -92,7 +93,7 @@ def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
   current = None
   for line in text.splitlines():
     m = _COMP.match(line)
-    if m and "=" not in line.split("{")[0]:
+    if m:
       current = m.group(1)
       continue
     m = _INSTR.match(line)
@@ -146,23 +147,22 @@ def kernel_times(profile: str | Path) -> dict[str, list[float]]:
     if e.get("ph") != "X" or (e.get("pid"), e.get("tid")) not in lanes:
       continue
     args = e.get("args") or {}
-    key = str(args.get("hlo_op") or args.get("long_name") or e.get("name", "?")).split(" ")[0]
+    key = str(args.get("hlo_op") or e.get("name", "?"))
     out[key][0] += float(e.get("dur", 0.0))
     out[key][1] += 1
   return dict(out)
 
 
-def _lookup(key: str, fusions: dict[str, dict]) -> Optional[str]:
-  if key in fusions:
-    return key
-  dotted = re.sub(r"_(\d+)$", r".\1", key)  # kernel input_transpose_fusion_3 = fusion ...fusion.3
-  return dotted if dotted in fusions else None
+def _kernel_name(fusion: str) -> str:
+  """A kernel's name as XLA's GPU backend writes it: input_transpose_fusion.3 -> ..._fusion_3."""
+  return re.sub(r"[.\-]", "_", fusion)
 
 
 def join(fusions: dict[str, dict], times: dict[str, list[float]], steps: int) -> list[dict]:
+  by_kernel = {_kernel_name(name): name for name in fusions}
   rows = []
   for key, (us, count) in times.items():
-    name = _lookup(key, fusions)
+    name = key if key in fusions else by_kernel.get(_kernel_name(key))
     f = fusions.get(name, {}) if name else {}
     rows.append({"kernel": key, "fusion": name, "ms_per_step": us / 1e3 / steps,
                  "count_per_step": count / steps, "shape": f.get("shape", ""),
@@ -178,7 +178,7 @@ def _tail(op_name: str, keep: int = 3) -> str:
 
 
 def by_source(rows: Iterable[dict]) -> list[dict]:
-  """Memory-bound time per (kernel kind, first source line): where the fusions come from."""
+  """Memory-bound time per (kernel kind, most common source line): where the fusions come from."""
   acc: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0.0])
   for r in rows:
     if r["library"] or not r["fusion"]:

@@ -113,6 +113,31 @@ def test_fusions_joined_to_kernels_and_charged_to_our_line(tmp_path):
   assert json.loads(out.read_text())["by_source"][0]["kind"] == "input_transpose_fusion"
 
 
+def test_parent_ids_as_written_without_the_shift():
+  """A dump whose parents are the callers' own ids (root 0) charges the same line."""
+  unshifted = HLO.replace("1 {file_location_id=1 parent_frame_id=1}",
+                          "1 {file_location_id=1 parent_frame_id=0}").replace(
+      "2 {file_location_id=2 parent_frame_id=2}", "2 {file_location_id=2 parent_frame_id=1}")
+  assert unshifted != HLO
+  for text in (HLO, unshifted):
+    fusion = hlo_fusions.parse_hlo(text)["input_transpose_fusion.3"]
+    assert fusion["sources"] == ["mjx_octo/octo/components/transformer.py:94 (MlpBlock.__call__)"]
+
+
+def test_tuple_parameters_start_a_computation():
+  """A while body's tuple parameter must not hide its header: its ops stay out of the fusion."""
+  body = """
+%region_0.2 (arg_tuple.1: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %arg_tuple.1 = (s32[], f32[4]{0}) parameter(0)
+  ROOT %add.9 = s32[] add(%arg_tuple.1, %arg_tuple.1), metadata={op_name="jit(step)/while/body/add"}
+}
+"""
+  text = HLO.replace("\nENTRY", body + "\nENTRY")
+  assert "%region_0.2" in text
+  fusion = hlo_fusions.parse_hlo(text)["input_reduce_fusion"]
+  assert fusion["op_names"] == ["jit(step)/transpose(jvp(OctoModule))/LayerNorm_0/reduce_sum"]
+
+
 def test_real_compiled_hlo_names_the_model_lines():
   """XLA's own text for a jitted grad of one of our blocks: its fusions point at our file."""
   block = MlpBlock(mlp_dim=32)
@@ -128,6 +153,11 @@ def test_real_compiled_hlo_names_the_model_lines():
           if any(s.startswith("mjx_octo/octo/components/transformer.py:") for s in f["sources"])]
   assert ours and all("MlpBlock.__call__" in s for f in ours for s in f["sources"]
                       if s.startswith("mjx_octo/"))
+  # flax's Dense records its own frame; the walk must reach the MlpBlock line that calls it
+  assert not [s for f in fusions.values() for s in f["sources"] if s.startswith("flax/")]
+  dense0 = [f for f in fusions.values() if any("/Dense_0/" in o for o in f["op_names"])]
+  assert any(f["sources"][:1] == ["mjx_octo/octo/components/transformer.py:94 (MlpBlock.__call__)"]
+             for f in dense0)
 
 
 def test_no_dump_is_a_clear_error(tmp_path):
