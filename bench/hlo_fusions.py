@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Iterable, Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from trace_summary import _kernel_lanes, _names, find_trace  # noqa: E402
+from trace_summary import _kernel_lanes, _names, group_name, read_events  # noqa: E402
 
 # a computation's header; its parameters may be tuples, so the brackets are matched greedily
 _COMP = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*(?:\(.*\)\s*->.*)?\{\s*$")
@@ -114,11 +114,10 @@ def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
       fusions[name] = {"shape": shape.strip(), "kind": kind.group(1) if kind else "",
                        "calls": calls.group(1) if calls else "", "self": entry}
   for f in fusions.values():
-    inner = comps.get(f.pop("calls"), [])
-    own = [f.pop("self")] if f.get("self", ("", ""))[0] else []
-    f.pop("self", None)
-    ops = Counter(o for o, _ in own + inner if o)
-    srcs = Counter(s for _, s in own + inner if s)
+    own = f.pop("self")
+    entries = ([own] if own[0] else []) + comps.get(f.pop("calls"), [])
+    ops = Counter(o for o, _ in entries if o)
+    srcs = Counter(s for _, s in entries if s)
     f["op_names"] = [o for o, _ in ops.most_common(3)]
     f["sources"] = [s for s, _ in srcs.most_common(3)]
   return fusions
@@ -136,12 +135,8 @@ def find_module(dump_dir: str | Path, pattern: str) -> Path:
 
 def kernel_times(profile: str | Path) -> dict[str, list[float]]:
   """Device time and count per kernel, keyed by the HLO op the profiler names."""
-  path = find_trace(profile) if Path(profile).is_dir() else Path(profile)
-  with gzip.open(path, "rt") as f:
-    doc = json.load(f)
-  events = doc["traceEvents"] if isinstance(doc, dict) else doc
-  procs, threads = _names(events)
-  _, lanes = _kernel_lanes(procs, threads)
+  _, events = read_events(profile)
+  _, lanes = _kernel_lanes(*_names(events))
   out: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
   for e in events:
     if e.get("ph") != "X" or (e.get("pid"), e.get("tid")) not in lanes:
@@ -183,7 +178,7 @@ def by_source(rows: Iterable[dict]) -> list[dict]:
   for r in rows:
     if r["library"] or not r["fusion"]:
       continue
-    kind = re.sub(r"([._]\d+)+$", "", r["kernel"])
+    kind = group_name(r["kernel"])
     src = r["sources"][0] if r["sources"] else (_tail(r["op_names"][0]) if r["op_names"] else "?")
     acc[(kind, src)][0] += r["ms_per_step"]
     acc[(kind, src)][1] += r["count_per_step"]

@@ -28,6 +28,15 @@ def find_trace(profile_dir: str | Path) -> Path:
   return traces[-1]
 
 
+def read_events(trace: str | Path) -> tuple[Path, list[dict]]:
+  """A trace's events, from the trace file or the newest one under a profile dir."""
+  trace = Path(trace)
+  path = find_trace(trace) if trace.is_dir() else trace
+  with gzip.open(path, "rt") as f:
+    doc = json.load(f)
+  return path, doc["traceEvents"] if isinstance(doc, dict) else doc
+
+
 def _names(events: list[dict]) -> tuple[dict, dict]:
   procs, threads = {}, {}
   for e in events:
@@ -78,11 +87,7 @@ def group_name(name: str) -> str:
 
 
 def summarize(trace: str | Path, top: int = 12) -> dict[str, Any]:
-  trace = Path(trace)
-  path = find_trace(trace) if trace.is_dir() else trace
-  with gzip.open(path, "rt") as f:
-    doc = json.load(f)
-  events = doc["traceEvents"] if isinstance(doc, dict) else doc
+  path, events = read_events(trace)
   procs, threads = _names(events)
   what, lanes = _kernel_lanes(procs, threads)
   work = [e for e in events if e.get("ph") == "X" and (e.get("pid"), e.get("tid")) in lanes]
