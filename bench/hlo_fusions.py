@@ -134,7 +134,8 @@ def find_module(dump_dir: str | Path, pattern: str) -> Path:
 
 
 def kernel_times(profile: str | Path) -> dict[str, list[float]]:
-  """Device time and count per kernel, keyed by the HLO op the profiler names."""
+  """Device time and count per kernel, keyed by the HLO op the profiler names, or by the kernel's
+  own name where that op is a command buffer (XLA's CUDA graphs), which holds many fusions."""
   _, events = read_events(profile)
   _, lanes = _kernel_lanes(*_names(events))
   out: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
@@ -142,7 +143,9 @@ def kernel_times(profile: str | Path) -> dict[str, list[float]]:
     if e.get("ph") != "X" or (e.get("pid"), e.get("tid")) not in lanes:
       continue
     args = e.get("args") or {}
-    key = str(args.get("hlo_op") or e.get("name", "?"))
+    op = str(args.get("hlo_op") or "")
+    # a kernel replayed from a CUDA graph names its command buffer as the op, not its fusion
+    key = op if op and not op.startswith("command_buffer") else str(e.get("name", "?"))
     out[key][0] += float(e.get("dur", 0.0))
     out[key][1] += 1
   return dict(out)

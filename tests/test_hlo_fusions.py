@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import inspect
 import json
 from pathlib import Path
 
@@ -68,7 +69,9 @@ def _trace(path: Path) -> Path:
             _meta("thread_name", 2, "XLA Ops", 21)]
   for step in range(2):
     t = step * 10_000
-    events += [_x(20, t, 3000, "input_transpose_fusion_3"),  # the kernel's name, underscored
+    # replayed from a CUDA graph: the profiler names the command buffer as its op, so the
+    # kernel's own name (the fusion's, underscored) is what joins it
+    events += [_x(20, t, 3000, "input_transpose_fusion_3", hlo_op="command_buffer_269"),
                _x(20, t + 3000, 1000, "some_kernel", hlo_op="input_reduce_fusion"),
                _x(20, t + 4000, 4000, "nvjet_sm90_tst_128x160_64x5_2x1_v_bz_TNT"),
                _x(21, t, 8000, "derived op line")]  # not a kernel lane: never counted
@@ -156,8 +159,10 @@ def test_real_compiled_hlo_names_the_model_lines():
   # flax's Dense records its own frame; the walk must reach the MlpBlock line that calls it
   assert not [s for f in fusions.values() for s in f["sources"] if s.startswith("flax/")]
   dense0 = [f for f in fusions.values() if any("/Dense_0/" in o for o in f["op_names"])]
-  assert any(f["sources"][:1] == ["mjx_octo/octo/components/transformer.py:94 (MlpBlock.__call__)"]
-             for f in dense0)
+  lines, first = inspect.getsourcelines(MlpBlock.__call__)
+  line = first + next(i for i, t in enumerate(lines) if "nn.Dense(self.mlp_dim" in t)
+  assert any(f["sources"][:1] == [f"mjx_octo/octo/components/transformer.py:{line} "
+                                  "(MlpBlock.__call__)"] for f in dense0)
 
 
 def test_no_dump_is_a_clear_error(tmp_path):
