@@ -17,8 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_octo.octo.components import layer_norm
-
 Dtype = Any
 
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
@@ -118,14 +116,13 @@ class Encoder1DBlock(nn.Module):
     if inputs.ndim != 3:
       raise ValueError(f"encoder block expects (batch, seq, width), got {inputs.shape}")
     mask = _combine_mask(rule_mask, key_mask, inputs.shape[:1])
-    norm = layer_norm.LayerNorm if layer_norm.layer_norm_impl() == "fused" else nn.LayerNorm
-    x = norm(dtype=self.dtype)(inputs)
+    x = nn.LayerNorm(dtype=self.dtype)(inputs)
     x = MultiHeadDotProductAttention(
         num_heads=self.num_heads, dtype=self.dtype, dropout_rate=self.attention_dropout_rate,
         attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic)
     x = nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
     x = x + inputs
-    y = norm(dtype=self.dtype)(x)
+    y = nn.LayerNorm(dtype=self.dtype)(x)
     y = MlpBlock(mlp_dim=self.mlp_dim, dtype=self.dtype,
                  dropout_rate=self.dropout_rate)(y, deterministic=deterministic)
     return x + y
