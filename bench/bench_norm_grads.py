@@ -6,16 +6,19 @@ batch and tokens for the norms' scale and bias (and the Dense biases) by summing
 first, on a transposed batch-minor copy, in f32 for the norms. A hand-written LayerNorm backward
 with the same sums changed nothing (c227eb9). This asks the next question on a small program,
 a stack of pre-LN sub-blocks ``x + Dense(LayerNorm(x))`` at the step's shapes, forward and
-backward, two ways:
+backward, three ways:
 
-  autodiff   flax's LayerNorm and Dense, differentiated by JAX, as the model is;
-  ones_dot   the same maths, with the scale, bias and Dense-bias gradients written as dots of
-             the flattened (B*N, D) gradient with a ones vector, which cuBLAS reads in place
-             (the scale's product g * xhat is rounded to the compute dtype first, so in bf16
-             its gradient differs from autodiff's by bf16 rounding; in fp32 they agree).
+  autodiff    flax's LayerNorm and Dense, differentiated by JAX, as the model is;
+  custom_sum  a hand-written backward whose scale, bias and Dense-bias gradients are sums over
+              the flattened (B*N, D) gradient, accumulated in f32;
+  ones_dot    the same backward with those sums written as dots with a ones vector, which
+              cuBLAS reads in place: the only difference from custom_sum.
 
-Each row gives the step time, the number of transposing fusions in the compiled program and the
-largest gradient difference from ``autodiff``.
+(Both hand-written ones form the scale's product g * xhat in the compute dtype, where flax's
+backward works in f32.) Each row gives the step time (variants interleaved over --rounds), the
+transposing fusions in the compiled program with their element count, the matmul calls, and the
+largest gradient difference from fp32 autodiff: whether ``autodiff`` makes the model's
+batch-minor transposes here at all, and whether the dot stays a matmul, are read off the same rows.
 
   python bench/bench_norm_grads.py                     # octo-base b256: (256, 690, 768), 4 blocks
   python bench/bench_norm_grads.py --batch 2 --tokens 8 --width 16 --steps 2   # a CPU smoke run
@@ -41,7 +44,7 @@ import numpy as np  # noqa: E402
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from mjx_octo.config import cli, write_json  # noqa: E402
 
-VARIANTS = ("autodiff", "ones_dot")
+VARIANTS = ("autodiff", "custom_sum", "ones_dot")
 DTYPES = {"bf16": jnp.bfloat16, "fp32": jnp.float32}
 
 
@@ -53,25 +56,29 @@ class BenchNormGradsConfig:
   width: int = 768
   blocks: int = 4
   dtype: str = "bf16"  # compute dtype; params stay fp32
-  variants: str = "autodiff,ones_dot"
-  steps: int = 20  # timed steps per variant, after one compile-and-warm-up step
+  variants: str = "autodiff,custom_sum,ones_dot"
+  steps: int = 10  # timed steps per variant and round, after one warm-up step
+  rounds: int = 2  # the variants take turns, round after round, so drift hits all alike
   seed: int = 0
   out: str | None = None  # JSON of every row
 
 
-def _sum_rows(g: jax.Array) -> jax.Array:
-  """(..., D) -> (D,): a dot with a ones vector, accumulated in f32."""
+def _sum_rows(g: jax.Array, how: str) -> jax.Array:
+  """(..., D) -> (D,) in f32: a reduce, or a dot with a ones vector."""
   flat = g.reshape(-1, g.shape[-1])
-  return jnp.dot(jnp.ones((flat.shape[0],), flat.dtype), flat,
-                 preferred_element_type=jnp.float32)
+  if how == "ones_dot":
+    return jnp.dot(jnp.ones((flat.shape[0],), flat.dtype), flat,
+                   preferred_element_type=jnp.float32, precision=jax.lax.Precision.HIGHEST)
+  return jnp.sum(flat, axis=0, dtype=jnp.float32)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _norm(x, scale, bias, eps):
-  return _norm_fwd(x, scale, bias, eps)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _norm(x, scale, bias, eps, how):
+  return _norm_fwd(x, scale, bias, eps, how)[0]
 
 
-def _norm_fwd(x, scale, bias, eps):
+def _norm_fwd(x, scale, bias, eps, how):
+  del how
   xf = x.astype(jnp.float32)
   mean = jnp.mean(xf, -1, keepdims=True)
   rstd = jax.lax.rsqrt(jnp.mean(jnp.square(xf - mean), -1, keepdims=True) + eps)
@@ -79,30 +86,31 @@ def _norm_fwd(x, scale, bias, eps):
   return y.astype(x.dtype), (x, mean, rstd, scale)
 
 
-def _norm_bwd(eps, res, g):
+def _norm_bwd(eps, how, res, g):
   del eps
   x, mean, rstd, scale = res
   xhat = (x.astype(jnp.float32) - mean) * rstd
   gs = g.astype(jnp.float32) * scale
   dx = rstd * (gs - jnp.mean(gs, -1, keepdims=True)
                - xhat * jnp.mean(gs * xhat, -1, keepdims=True))
-  return dx.astype(x.dtype), _sum_rows(g * xhat.astype(g.dtype)), _sum_rows(g)
+  return dx.astype(x.dtype), _sum_rows(g * xhat.astype(g.dtype), how), _sum_rows(g, how)
 
 
 _norm.defvjp(_norm_fwd, _norm_bwd)
 
 
-@jax.custom_vjp
-def _add_bias(y, b):
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _add_bias(y, b, how):
+  del how
   return y + b.astype(y.dtype)
 
 
-def _add_bias_fwd(y, b):
-  return _add_bias(y, b), None
+def _add_bias_fwd(y, b, how):
+  return _add_bias(y, b, how), None
 
 
-def _add_bias_bwd(_, g):
-  return g, _sum_rows(g)
+def _add_bias_bwd(how, _, g):
+  return g, _sum_rows(g, how)
 
 
 _add_bias.defvjp(_add_bias_fwd, _add_bias_bwd)
@@ -124,9 +132,9 @@ def forward(variant: str, params: list[dict], x: jax.Array, dtype) -> jax.Array:
       h = nn.LayerNorm(dtype=dtype).apply({"params": {"scale": p["scale"], "bias": p["bias"]}}, x)
       h = nn.Dense(x.shape[-1], dtype=dtype).apply(
           {"params": {"kernel": p["kernel"], "bias": p["dense_bias"]}}, h)
-    elif variant == "ones_dot":
-      h = _norm(x, p["scale"], p["bias"], 1e-6)
-      h = _add_bias(jnp.dot(h, p["kernel"].astype(dtype)), p["dense_bias"])
+    elif variant in ("custom_sum", "ones_dot"):
+      h = _norm(x, p["scale"], p["bias"], 1e-6, variant)
+      h = _add_bias(jnp.dot(h, p["kernel"].astype(dtype)), p["dense_bias"], variant)
     else:
       raise ValueError(f"--variants: {variant!r} is not one of {VARIANTS}")
     x = x + h
@@ -137,8 +145,24 @@ def loss_fn(variant, params, x, probe, dtype):
   return jnp.sum(forward(variant, params, x, dtype).astype(jnp.float32) * probe)
 
 
-def _transposes(text: str) -> int:
-  return len(re.findall(r"^\s*(?:ROOT\s+)?%[\w.\-]*transpose[\w.\-]* = ", text, re.M))
+_FUSION = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = \(?([a-z0-9]+\[[0-9,]*\]).*? fusion\(", re.M)
+_MATMUL = re.compile(r'custom_call_target="__cublas|__triton_gemm|kind=kCustom.*triton_gemm|'
+                     r"^\s*(?:ROOT\s+)?%[\w.\-]+ = \S+ dot\(", re.M)
+
+
+def transposes(text: str) -> tuple[int, int]:
+  """Transposing fusions launched by a compiled program, and their first outputs' elements."""
+  count = elements = 0
+  for name, shape in _FUSION.findall(text):
+    if "transpose" in name:
+      count += 1
+      dims = shape.split("[", 1)[1].rstrip("]")
+      elements += int(np.prod([int(d) for d in dims.split(",") if d])) if dims else 1
+  return count, elements
+
+
+def matmuls(text: str) -> int:
+  return len(_MATMUL.findall(text))
 
 
 def run(cfg: BenchNormGradsConfig) -> dict:
@@ -148,43 +172,55 @@ def run(cfg: BenchNormGradsConfig) -> dict:
     raise SystemExit(f"--variants: {bad or cfg.variants!r}: expected a comma list of {VARIANTS}")
   if cfg.dtype not in DTYPES:
     raise SystemExit(f"--dtype: {cfg.dtype!r} is not one of {tuple(DTYPES)}")
+  if cfg.rounds < 1 or cfg.steps < 1:
+    raise SystemExit(f"--rounds {cfg.rounds} --steps {cfg.steps}: both must be at least 1")
   dtype = DTYPES[cfg.dtype]
   kx, kp = jax.random.split(jax.random.PRNGKey(cfg.seed + 1))
-  x = (2.0 + jax.random.normal(kx, (cfg.batch, cfg.tokens, cfg.width))).astype(dtype)
-  probe = jax.random.normal(kp, x.shape)
-  params = init_params(cfg)
-  rows, reference = [], None
+  x32 = 2.0 + jax.random.normal(kx, (cfg.batch, cfg.tokens, cfg.width))
+  x, probe, params = x32.astype(dtype), jax.random.normal(kp, x32.shape), init_params(cfg)
+  grad = jax.jit(jax.grad(partial(loss_fn, "autodiff"), argnums=(0, 1)), static_argnums=(3,))
+  reference = [np.asarray(g, np.float32) for g in
+               jax.tree.leaves(grad(params, x.astype(jnp.float32), probe, jnp.float32))]
+  rows, programs = {}, {}
   for variant in variants:
     step = jax.jit(jax.grad(partial(loss_fn, variant), argnums=(0, 1)), static_argnums=(3,))
     t0 = time.perf_counter()
-    compiled = step.lower(params, x, probe, dtype).compile()
+    programs[variant] = step.lower(params, x, probe, dtype).compile()
     compile_s = time.perf_counter() - t0
-    grads = jax.block_until_ready(compiled(params, x, probe))
-    times = []
-    for _ in range(cfg.steps):
-      t0 = time.perf_counter()
-      jax.block_until_ready(compiled(params, x, probe))
-      times.append(time.perf_counter() - t0)
-    flat = [np.asarray(g, np.float32) for g in jax.tree.leaves(grads)]
-    if reference is None:
-      reference = flat
-    diff = max(float(np.max(np.abs(a - b)) / (np.max(np.abs(b)) + 1e-12))
-               for a, b in zip(flat, reference))
-    row = {"variant": variant, "ms_per_step": 1e3 * float(np.median(times)),
-           "compile_s": compile_s, "transpose_fusions": _transposes(compiled.as_text()),
-           "max_rel_grad_diff_vs_first": diff}
-    rows.append(row)
-    print(f"[bench_norm_grads] {variant}: {row['ms_per_step']:.2f} ms/step (median of "
-          f"{cfg.steps}), {row['transpose_fusions']} transposing fusions, compile "
-          f"{compile_s:.1f} s, grads vs {variants[0]}: {diff:.2e} (relative)", flush=True)
+    grads = jax.block_until_ready(programs[variant](params, x, probe))
+    diff = max(float(np.max(np.abs(np.asarray(a, np.float32) - b)) / (np.max(np.abs(b)) + 1e-12))
+               for a, b in zip(jax.tree.leaves(grads), reference))
+    text = programs[variant].as_text()
+    count, elements = transposes(text)
+    rows[variant] = {"variant": variant, "compile_s": compile_s, "transpose_fusions": count,
+                     "transposed_elements": elements, "matmuls": matmuls(text),
+                     "max_rel_grad_diff_vs_fp32_autodiff": diff, "times_s": []}
+  for _ in range(cfg.rounds):
+    for variant in variants:
+      for _ in range(cfg.steps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(programs[variant](params, x, probe))
+        rows[variant]["times_s"].append(time.perf_counter() - t0)
+  for r in rows.values():
+    r["ms_per_step"] = 1e3 * float(np.median(r["times_s"]))
+    r["ms_per_round"] = [1e3 * float(np.median(r["times_s"][i * cfg.steps:(i + 1) * cfg.steps]))
+                         for i in range(cfg.rounds)]
+    print(f"[bench_norm_grads] {r['variant']}: {r['ms_per_step']:.2f} ms/step (medians by round "
+          f"{', '.join(f'{t:.2f}' for t in r['ms_per_round'])}), {r['transpose_fusions']} "
+          f"transposing fusions ({r['transposed_elements']:,} elements), {r['matmuls']} matmuls, "
+          f"compile {r['compile_s']:.1f} s, grads vs fp32 autodiff {r['max_rel_grad_diff_vs_fp32_autodiff']:.1e}",
+          flush=True)
   dev = jax.devices()[0]
   result = {"config": dataclasses.asdict(cfg), "device": dev.device_kind,
-            "platform": dev.platform, "jax_version": jax.__version__, "rows": rows}
+            "platform": dev.platform, "jax_version": jax.__version__,
+            "rows": list(rows.values())}
   print(f"\n{cfg.blocks} blocks at ({cfg.batch}, {cfg.tokens}, {cfg.width}) {cfg.dtype} on "
-        f"{dev.device_kind}\n| variant | ms/step | transposing fusions | grad diff |\n|---|---|---|---|")
-  for r in rows:
-    print(f"| {r['variant']} | {r['ms_per_step']:.2f} | {r['transpose_fusions']} | "
-          f"{r['max_rel_grad_diff_vs_first']:.1e} |")
+        f"{dev.device_kind}\n| variant | ms/step | transposing fusions (elements) | matmuls | "
+        "grad diff vs fp32 autodiff |\n|---|---|---|---|---|")
+  for r in rows.values():
+    print(f"| {r['variant']} | {r['ms_per_step']:.2f} | {r['transpose_fusions']} "
+          f"({r['transposed_elements']:,}) | {r['matmuls']} | "
+          f"{r['max_rel_grad_diff_vs_fp32_autodiff']:.1e} |")
   if cfg.out:
     write_json(cfg.out, result)
   return result

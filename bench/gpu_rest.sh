@@ -61,7 +61,8 @@ find "$HLO_PROF" -name perfetto_trace.json.gz -exec cp {} "$K/" \; 2>/dev/null
 [ -n "$(ls -A "$K")" ] && tar czf "$OUT/octo_hlo.tgz" -C "$K" .
 # the next question (2026-12-24): XLA sums the norms' and biases' gradients over batch and tokens
 # on a batch-minor transposed copy; pre-LN sub-blocks at the step's shapes with those gradients
-# as JAX's own against dots with a ones vector, time and transposing fusions each (~1 min).
+# as JAX's own, as hand-written f32 sums and as dots with a ones vector: time, transposing
+# fusions and matmuls each (~1 min).
 # Alone:  ONLY=norm_grads DEADLINE=150 bash bench/gpu_rest.sh
 stage norm_grads 120 python3 bench/bench_norm_grads.py --out "$R/bench_norm_grads.json"
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
@@ -78,5 +79,5 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join norm_grads render demos_10k demos; do echo "--- $f"; tail -n 12 $R/logs/$f.log \
-  2>/dev/null | cut -c1-220; done
+for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join norm_grads render demos_10k demos; do
+  echo "--- $f"; tail -n 12 $R/logs/$f.log 2>/dev/null | cut -c1-220; done
