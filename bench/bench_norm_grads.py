@@ -35,6 +35,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
@@ -42,6 +43,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
+from hlo_fusions import parse_hlo  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
 
 VARIANTS = ("autodiff", "custom_sum", "ones_dot")
@@ -50,7 +52,7 @@ DTYPES = {"bf16": jnp.bfloat16, "fp32": jnp.float32}
 
 @dataclasses.dataclass
 class BenchNormGradsConfig:
-  """Pre-LN sub-blocks at the b256 step's shapes, parameter gradients two ways."""
+  """Pre-LN sub-blocks at the b256 step's shapes, parameter gradients three ways."""
   batch: int = 256
   tokens: int = 690  # the sequence length in the b256 step's HLO (f32[690,768,256])
   width: int = 768
@@ -145,7 +147,7 @@ def loss_fn(variant, params, x, probe, dtype):
   return jnp.sum(forward(variant, params, x, dtype).astype(jnp.float32) * probe)
 
 
-_FUSION = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = \(?([a-z0-9]+\[[0-9,]*\]).*? fusion\(", re.M)
+_FIRST_DIMS = re.compile(r"[a-z0-9]+\[([0-9,]*)\]")
 _MATMUL = re.compile(r'custom_call_target="__cublas|__triton_gemm|kind=kCustom.*triton_gemm|'
                      r"^\s*(?:ROOT\s+)?%[\w.\-]+ = \S+ dot\(", re.M)
 
@@ -153,16 +155,21 @@ _MATMUL = re.compile(r'custom_call_target="__cublas|__triton_gemm|kind=kCustom.*
 def transposes(text: str) -> tuple[int, int]:
   """Transposing fusions launched by a compiled program, and their first outputs' elements."""
   count = elements = 0
-  for name, shape in _FUSION.findall(text):
+  for name, fusion in parse_hlo(text).items():
     if "transpose" in name:
       count += 1
-      dims = shape.split("[", 1)[1].rstrip("]")
-      elements += int(np.prod([int(d) for d in dims.split(",") if d])) if dims else 1
+      dims = _FIRST_DIMS.search(fusion["shape"]).group(1)
+      elements += int(np.prod([int(d) for d in dims.split(",") if d]))
   return count, elements
 
 
 def matmuls(text: str) -> int:
   return len(_MATMUL.findall(text))
+
+
+def _grad_fn(variant: str):
+  """The jitted gradient of loss_fn in params and x, the compute dtype static."""
+  return jax.jit(jax.grad(partial(loss_fn, variant), argnums=(0, 1)), static_argnums=(3,))
 
 
 def run(cfg: BenchNormGradsConfig) -> dict:
@@ -178,14 +185,12 @@ def run(cfg: BenchNormGradsConfig) -> dict:
   kx, kp = jax.random.split(jax.random.PRNGKey(cfg.seed + 1))
   x32 = 2.0 + jax.random.normal(kx, (cfg.batch, cfg.tokens, cfg.width))
   x, probe, params = x32.astype(dtype), jax.random.normal(kp, x32.shape), init_params(cfg)
-  grad = jax.jit(jax.grad(partial(loss_fn, "autodiff"), argnums=(0, 1)), static_argnums=(3,))
-  reference = [np.asarray(g, np.float32) for g in
-               jax.tree.leaves(grad(params, x.astype(jnp.float32), probe, jnp.float32))]
+  reference = [np.asarray(g, np.float32) for g in jax.tree.leaves(
+      _grad_fn("autodiff")(params, x.astype(jnp.float32), probe, jnp.float32))]
   rows, programs = {}, {}
   for variant in variants:
-    step = jax.jit(jax.grad(partial(loss_fn, variant), argnums=(0, 1)), static_argnums=(3,))
     t0 = time.perf_counter()
-    programs[variant] = step.lower(params, x, probe, dtype).compile()
+    programs[variant] = _grad_fn(variant).lower(params, x, probe, dtype).compile()
     compile_s = time.perf_counter() - t0
     grads = jax.block_until_ready(programs[variant](params, x, probe))
     diff = max(float(np.max(np.abs(np.asarray(a, np.float32) - b)) / (np.max(np.abs(b)) + 1e-12))
