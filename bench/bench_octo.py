@@ -66,6 +66,7 @@ import numpy as np  # noqa: E402
 
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from mjx_octo.config import write_json  # noqa: E402
+from mjx_octo.octo.components.param_grads import param_grads_impl  # noqa: E402
 
 ANCHOR_4090_MS = 77.0  # official octo-base sampling latency on an RTX 4090 (issue 4's anchor)
 GOAL_H100_MS = 10.0
@@ -752,13 +753,15 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
           "python": platform.python_version(), "host": platform.node(),
           "peak_tflops": args.peak_tflops, "args": dict(vars(args)),
           "xla_flags": os.environ.get("XLA_FLAGS", ""),  # flag sweeps differ only here
+          "param_grads": param_grads_impl(),  # $MJX_OCTO_PARAM_GRADS
           "anchor_official_octo_base_rtx4090_ms": ANCHOR_4090_MS,
           "goal_h100_latency_ms": GOAL_H100_MS,
           "notes": ["language as precomputed T5 embeddings: T5 is neither timed nor loaded",
                     "MFU = analytic model FLOPs (3x forward) / step time / peak_tflops",
                     "latency = median of single block_until_ready'd sample_actions calls"]}
   log(f"device {dev.device_kind} ({dev.platform}), jax {jax.__version__}, "
-      f"peak {args.peak_tflops:g} TFLOP/s for MFU, presets {args.presets}")
+      f"peak {args.peak_tflops:g} TFLOP/s for MFU, presets {args.presets}, "
+      f"param grads {param_grads_impl()}")
   kind = dev.device_kind
   if dev.platform == "gpu" and ("PCIe" in kind or not any(k in kind for k in ("H100", "H200"))):
     log(f"note: --peak-tflops {args.peak_tflops:g} is the H100 SXM bf16 dense peak; pass this "

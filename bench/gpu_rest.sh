@@ -65,6 +65,13 @@ find "$HLO_PROF" -name perfetto_trace.json.gz -exec cp {} "$K/" \; 2>/dev/null
 # fusions and matmuls each (~1 min).
 # Alone:  ONLY=norm_grads DEADLINE=150 bash bench/gpu_rest.sh
 stage norm_grads 120 python3 bench/bench_norm_grads.py --out "$R/bench_norm_grads.json"
+# the same gradients in the model (mjx_octo/octo/components/param_grads.py, opt-in): the b256
+# step with JAX's gradients and with the blocks' norm and bias gradients as ones-vector dots, four
+# fresh processes in turn (a row ~55 s, 42 of it compiling, H200), each JSON's meta.param_grads
+# naming its way. Alone:  ONLY=norm_grads,param_grads_ab DEADLINE=420 bash bench/gpu_rest.sh
+stage param_grads_ab 270 bash -c 'for i in 1 2; do for g in autodiff ones_dot; do echo "[param_grads_ab] $g $i"
+  MJX_OCTO_PARAM_GRADS=$g python3 bench/bench_octo.py --presets octo_base \
+    --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_${g}_$i.json" || exit; done; done' "$R"
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
@@ -79,5 +86,7 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join norm_grads render demos_10k demos; do
+echo "--- param_grads_ab runs"; grep -h "^\[param_grads_ab\]\|^| train step" \
+  $R/logs/param_grads_ab.log 2>/dev/null | cut -c1-160
+for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join norm_grads param_grads_ab render demos_10k demos; do
   echo "--- $f"; tail -n 12 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

@@ -160,7 +160,7 @@ def test_real_compiled_hlo_names_the_model_lines():
   assert not [s for f in fusions.values() for s in f["sources"] if s.startswith("flax/")]
   dense0 = [f for f in fusions.values() if any("/Dense_0/" in o for o in f["op_names"])]
   lines, first = inspect.getsourcelines(MlpBlock.__call__)
-  line = first + next(i for i, t in enumerate(lines) if "nn.Dense(self.mlp_dim" in t)
+  line = first + next(i for i, t in enumerate(lines) if "dense(self.mlp_dim," in t)
   assert any(f["sources"][:1] == [f"mjx_octo/octo/components/transformer.py:{line} "
                                   "(MlpBlock.__call__)"] for f in dense0)
 

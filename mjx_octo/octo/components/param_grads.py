@@ -1,0 +1,122 @@
+"""The encoder blocks' norm and bias parameter gradients as dots with a ones vector (opt-in).
+
+The octo-base b256 step's profile (docs/BENCHMARKS.md, 2026-12-24) charges ~50 of its ~315 ms
+to the LayerNorms' backward passes and ~12 ms to the MLP's bias gradient. In its HLO those are the
+parameter gradients: sums of (B, N, D) activations over batch and tokens, which XLA splits batch
+first over a transposed batch-minor copy. Here the same gradients are ``ones @ g.reshape(-1, D)``,
+a matmul that reads the activation in place, and everything else is flax's own: the norm's
+normalisation and its input gradient stay autodiff of ``flax.linen.LayerNorm`` without params,
+the Dense kernel stays a dot. The classes keep flax's names (``LayerNorm``, ``Dense``), so their
+instances are ``LayerNorm_0``, ``Dense_1`` ... and the param tree is unchanged.
+
+Opt-in (``MJX_OCTO_PARAM_GRADS=ones_dot``) until a GPU run says whether it is faster:
+``bench/bench_norm_grads.py`` asks first on a small program at the step's shapes.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import partial
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+PARAM_GRADS_ENV = "MJX_OCTO_PARAM_GRADS"
+PARAM_GRADS_IMPLS = ("autodiff", "ones_dot")
+
+
+def param_grads_impl() -> str:
+  """How the blocks' norm and bias params get their gradients: $MJX_OCTO_PARAM_GRADS."""
+  impl = os.environ.get(PARAM_GRADS_ENV, "autodiff") or "autodiff"
+  if impl not in PARAM_GRADS_IMPLS:
+    raise ValueError(f"${PARAM_GRADS_ENV}={impl!r}: expected one of {PARAM_GRADS_IMPLS}")
+  return impl
+
+
+def block_modules() -> tuple[type[nn.Module], type[nn.Module]]:
+  """(LayerNorm, Dense) classes for the encoder blocks under the chosen gradient."""
+  if param_grads_impl() == "ones_dot":
+    return LayerNorm, Dense
+  return nn.LayerNorm, nn.Dense
+
+
+def sum_rows(g: jax.Array) -> jax.Array:
+  """(..., D) -> (D,) in f32, as a matmul with a ones vector."""
+  flat = g.reshape(-1, g.shape[-1])
+  return jnp.dot(jnp.ones((flat.shape[0],), flat.dtype), flat, preferred_element_type=jnp.float32)
+
+
+@jax.custom_vjp
+def _add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
+  return y + bias.astype(y.dtype)
+
+
+def _add_bias_fwd(y, bias):
+  return _add_bias(y, bias), bias
+
+
+def _add_bias_bwd(bias, g):
+  return g, sum_rows(g).astype(bias.dtype)
+
+
+_add_bias.defvjp(_add_bias_fwd, _add_bias_bwd)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _scale_shift(xhat: jax.Array, scale: jax.Array, bias: jax.Array, out_dtype: Any) -> jax.Array:
+  return (xhat * scale.astype(xhat.dtype) + bias.astype(xhat.dtype)).astype(out_dtype)
+
+
+def _scale_shift_fwd(xhat, scale, bias, out_dtype):
+  return _scale_shift(xhat, scale, bias, out_dtype), (xhat, scale, bias)
+
+
+def _scale_shift_bwd(out_dtype, residuals, g):
+  del out_dtype
+  xhat, scale, bias = residuals
+  dxhat = g.astype(xhat.dtype) * scale.astype(xhat.dtype)
+  # the product in the gradient's (compute) dtype, so the dot reads a bf16 tensor as flax's reduce
+  # would not: the sum itself accumulates in f32
+  dscale = sum_rows(g * xhat.astype(g.dtype)).astype(scale.dtype)
+  return dxhat, dscale, sum_rows(g).astype(bias.dtype)
+
+
+_scale_shift.defvjp(_scale_shift_fwd, _scale_shift_bwd)
+
+
+class LayerNorm(nn.Module):
+  """flax's LayerNorm (f32 statistics, ``dtype`` out) with scale and bias gradients as dots."""
+
+  epsilon: float = 1e-6
+  dtype: Any = None
+  param_dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    width = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (width,), self.param_dtype)
+    bias = self.param("bias", nn.initializers.zeros, (width,), self.param_dtype)
+    out_dtype = jnp.dtype(self.dtype or jnp.result_type(x, scale))
+    xhat = nn.LayerNorm(epsilon=self.epsilon, dtype=jnp.float32, use_scale=False,
+                        use_bias=False, name="normalise")(x)
+    return _scale_shift(xhat, scale, bias, out_dtype)
+
+
+class Dense(nn.Module):
+  """flax's Dense (dot in ``dtype``, then the bias) with the bias gradient as a dot."""
+
+  features: int
+  dtype: Any = None
+  param_dtype: Any = jnp.float32
+  kernel_init: Callable = nn.initializers.lecun_normal()
+  bias_init: Callable = nn.initializers.zeros
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features), self.param_dtype)
+    bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+    x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+    y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+    return _add_bias(y, bias)
