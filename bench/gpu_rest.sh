@@ -68,8 +68,10 @@ stage norm_grads 120 python3 bench/bench_norm_grads.py --out "$R/bench_norm_grad
 # the same gradients in the model (mjx_octo/octo/components/param_grads.py, opt-in): the b256
 # step with JAX's gradients and with the blocks' norm and bias gradients as ones-vector dots, four
 # fresh processes in turn (AB_ROUNDS=2 rounds; a row ~55 s, 42 of it compiling, H200), each JSON's
-# meta.param_grads naming its way. Alone:  ONLY=norm_grads,param_grads_ab DEADLINE=420 bash bench/gpu_rest.sh
-stage param_grads_ab 270 bash -c 'for i in $(seq "$1"); do for g in autodiff ones_dot; do
+# meta.param_grads naming its way. norm_grads' matmul counts say whether XLA keeps the dots as
+# matmuls. Alone:  ONLY=norm_grads,param_grads_ab DEADLINE=420 bash bench/gpu_rest.sh
+stage param_grads_ab $(( 135 * ${AB_ROUNDS:-2} )) bash -c \
+  'for i in $(seq "$1"); do for g in autodiff ones_dot; do
   echo "[param_grads_ab] $g $i"; MJX_OCTO_PARAM_GRADS=$g python3 bench/bench_octo.py \
     --presets octo_base --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_${g}_$i.json" \
     || exit; done; done' "$R" "${AB_ROUNDS:-2}"

@@ -55,6 +55,15 @@ def test_module_matches_flax(name, dtype, tol):
   assert min(float(jnp.abs(g).max()) for g in jax.tree.leaves(gp)) > 1e-2  # not zeros
 
 
+def test_sum_rows_accumulates_in_f32():
+  """Thousands of bf16 rows with a non-zero mean: a bf16 accumulator would be off by percents."""
+  g = (1.0 + 0.5 * jax.random.normal(jax.random.PRNGKey(3), (4, 1024, 8))).astype(jnp.bfloat16)
+  ours = param_grads.sum_rows(g)
+  assert ours.dtype == jnp.float32
+  exact = np.asarray(g, np.float64).reshape(-1, 8).sum(0)
+  np.testing.assert_allclose(np.asarray(ours, np.float64), exact, rtol=1e-5)
+
+
 def test_param_gradients_are_dots_with_a_ones_vector():
   ours = param_grads.LayerNorm()
   x = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 16))
@@ -63,6 +72,7 @@ def test_param_gradients_are_dots_with_a_ones_vector():
   flax_jaxpr = str(jax.make_jaxpr(jax.grad(
       lambda p: jnp.sum(nn.LayerNorm().apply(p, x) ** 2)))(params))
   assert jaxpr.count("dot_general") == 2 and flax_jaxpr.count("dot_general") == 0
+  assert jaxpr.count("precision=(Precision.HIGHEST, Precision.HIGHEST)") == 2  # no TF32 on a GPU
 
 
 def test_block_uses_the_dots_only_when_asked(monkeypatch):

@@ -7,7 +7,8 @@ first over a transposed batch-minor copy. Here the same gradients are ``ones @ g
 a matmul that reads the activation in place, and everything else is flax's own: the norm's
 normalisation and its input gradient stay autodiff of ``flax.linen.LayerNorm`` without params,
 the Dense kernel stays a dot. The classes keep flax's names (``LayerNorm``, ``Dense``), so their
-instances are ``LayerNorm_0``, ``Dense_1`` ... and the param tree is unchanged.
+instances are ``LayerNorm_0``, ``Dense_1`` ... and the param tree is unchanged. They serve the
+encoder blocks' norms and every ``MlpBlock`` (the blocks' and the MAP head's).
 
 Opt-in (``MJX_OCTO_PARAM_GRADS=ones_dot``) until a GPU run says whether it is faster:
 ``bench/bench_norm_grads.py`` asks first on a small program at the step's shapes.
@@ -43,9 +44,10 @@ def block_modules() -> tuple[type[nn.Module], type[nn.Module]]:
 
 
 def sum_rows(g: jax.Array) -> jax.Array:
-  """(..., D) -> (D,) in f32, as a matmul with a ones vector."""
+  """(..., D) -> (D,) in f32, as a matmul with a ones vector (HIGHEST: an f32 g is no TF32 dot)."""
   flat = g.reshape(-1, g.shape[-1])
-  return jnp.dot(jnp.ones((flat.shape[0],), flat.dtype), flat, preferred_element_type=jnp.float32)
+  return jnp.dot(jnp.ones((flat.shape[0],), flat.dtype), flat, preferred_element_type=jnp.float32,
+                 precision=jax.lax.Precision.HIGHEST)
 
 
 @jax.custom_vjp
