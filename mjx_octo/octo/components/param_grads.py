@@ -79,8 +79,8 @@ def _scale_shift_bwd(out_dtype, residuals, g):
   del out_dtype
   xhat, scale, bias = residuals
   dxhat = g.astype(xhat.dtype) * scale.astype(xhat.dtype)
-  # the product in the gradient's (compute) dtype, so the dot reads a bf16 tensor as flax's reduce
-  # would not: the sum itself accumulates in f32
+  # the product in the gradient's (compute) dtype: the dot reads bf16 where flax's reduce reads an
+  # f32 copy; the sum still accumulates in f32
   dscale = sum_rows(g * xhat.astype(g.dtype)).astype(scale.dtype)
   return dxhat, dscale, sum_rows(g).astype(bias.dtype)
 

@@ -95,11 +95,11 @@ class MlpBlock(nn.Module):
     out_dim = inputs.shape[-1] if self.out_dim is None else self.out_dim
     _, dense = param_grads.block_modules()
     x = dense(self.mlp_dim, dtype=self.dtype, kernel_init=self.kernel_init,
-                 bias_init=self.bias_init)(inputs)
+              bias_init=self.bias_init)(inputs)
     x = nn.gelu(x, approximate=True)
     x = nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
     x = dense(out_dim, dtype=self.dtype, kernel_init=self.kernel_init,
-                 bias_init=self.bias_init)(x)
+              bias_init=self.bias_init)(x)
     return nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
 
 
