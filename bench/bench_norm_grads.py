@@ -45,6 +45,7 @@ import numpy as np  # noqa: E402
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from hlo_fusions import parse_hlo  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
+from mjx_octo.octo.components.param_grads import sum_rows  # noqa: E402
 
 VARIANTS = ("autodiff", "custom_sum", "ones_dot")
 DTYPES = {"bf16": jnp.bfloat16, "fp32": jnp.float32}
@@ -66,12 +67,10 @@ class BenchNormGradsConfig:
 
 
 def _sum_rows(g: jax.Array, how: str) -> jax.Array:
-  """(..., D) -> (D,) in f32: a reduce, or a dot with a ones vector."""
-  flat = g.reshape(-1, g.shape[-1])
+  """(..., D) -> (D,) in f32: a reduce, or the model's dot with a ones vector."""
   if how == "ones_dot":
-    return jnp.dot(jnp.ones((flat.shape[0],), flat.dtype), flat,
-                   preferred_element_type=jnp.float32, precision=jax.lax.Precision.HIGHEST)
-  return jnp.sum(flat, axis=0, dtype=jnp.float32)
+    return sum_rows(g)
+  return jnp.sum(g.reshape(-1, g.shape[-1]), axis=0, dtype=jnp.float32)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(3, 4))
