@@ -20,7 +20,8 @@ from train.eval import EvalConfig
 
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
-           "finding_proprio", "finding_train_seed", "finding_recipe", "finding_cpu_smoke")
+           "finding_proprio", "finding_train_seed", "finding_recipe", "finding_dart_recipe",
+           "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -199,6 +200,21 @@ def test_shipped_presets_plan(name):
         (g, str(seed)) for g in want for seed in (0, 1, 2)]
     assert optims == [want[s["variant"]["group"]] for s in steps]
     assert optims[0] != optims[3] and optims[3].clip_grad_norm == 1.0
+  if name == "finding_dart_recipe":  # finding_recipe's optimisers on finding_train_seed's DART demos
+    assert len({s["demos_dir"] for s in steps}) == 1
+    assert {_value(s["demos_args"], "--action-noise") for s in steps} == {"1.0"}
+    recipe = F.plan(cli(F.FindingsConfig, ["--preset", "finding_recipe"]))
+    dart = F.plan(cli(F.FindingsConfig, ["--preset", "finding_train_seed"]))[6:]
+    assert [s["variant"]["group"] for s in dart] == ["300 DART demos"] * 3
+    # the same runs as theirs but for where they are written: the seed's-recipe half can be read
+    # from finding_train_seed's DART group, and each Octo run differs from finding_recipe's only
+    # in its demos
+    pathless = lambda s, out: [a.replace(out, "OUT") for a in s["ft_args"] if "/demos/" not in a]
+    for mine, theirs in zip(steps, dart + recipe[3:]):
+      out = lambda x: str(Path(x["ft_dir"]).parent)
+      assert pathless(mine, out(mine)) == pathless(theirs, out(theirs))
+    assert [_value(s["demos_args"], "--action-noise") for s in recipe] == [None] * 6
+    assert steps[0]["demos_args"][4:] == dart[0]["demos_args"][4:]
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [_value(s["ft_args"], "--proprio") for s in steps] == ["none", "qpos"]
