@@ -76,6 +76,9 @@ stage norm_grads 120 python3 bench/bench_norm_grads.py --out "$R/bench_norm_grad
 # (cublas), and with no cuBLAS fallback (triton_only), plus the forward pass with its bias and
 # GELU in f32 (forward_f32): which of them gets a BIAS or GELU epilogue. One process per option
 # set (MLP_SETS, space-separated), since XLA's in-process autotuning cache ignores the options.
+# On an H100 (2026-12-24, docs/device_runs/2026-12-24e_h100_dart_octo_recipe_epilogues) cublas
+# gave the forward BIAS and BIAS_GELU epilogues (7.48 -> 5.70 ms) but training only BIAS ones
+# (19.57 -> 20.39 ms); triton_only was slower in all three ways. Each set took 49-97 s there.
 # Alone:  ONLY=mlp_epilogue DEADLINE=300 bash bench/gpu_rest.sh
 stage mlp_epilogue 270 bash -c 'rc=0; for o in $1; do echo "[mlp_epilogue] $o"
   python3 bench/bench_mlp_epilogue.py --ways train,forward,forward_f32 --option-sets "$o" \
@@ -85,7 +88,9 @@ stage mlp_epilogue 270 bash -c 'rc=0; for o in $1; do echo "[mlp_epilogue] $o"
 # "none" for XLA's defaults, blanks around a set ignored; XLA_AB_ROUNDS=1 round; ~60 s a row),
 # each JSON naming its meta.xla_flags and its train row's gemm_calls and cublas_epilogues: whether
 # the model's GEMMs take the epilogues too, and the step with them. On an H100 (2026-12-23) Triton
-# GEMMs off alone and cuBLASLt on alone each left the step within 1%, with no census then.
+# GEMMs off alone and cuBLASLt on alone each left the step within 1%, with no census then; both
+# together gave 309.2 ms against the default's 308.2 in param_grads_ab's run (H100, 2026-12-24,
+# where the "none" set was lost to a blank XLA_FLAGS, since fixed).
 # Alone:  ONLY=xla_flags_ab DEADLINE=180 bash bench/gpu_rest.sh
 XLA_AB=${XLA_AB:-none;--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true}
 IFS=';' read -ra xla_sets <<< "$XLA_AB"
@@ -93,7 +98,8 @@ stage xla_flags_ab $(( 75 * ${#xla_sets[@]} * ${XLA_AB_ROUNDS:-1} )) bash -c \
   'rc=0; IFS=";" read -ra sets <<< "$2"; for i in $(seq "$1"); do for j in "${!sets[@]}"; do
   read -r f <<< "${sets[$j]}"; [[ -z $f ]] && { echo "[xla_flags_ab] set $j is blank"; rc=2
   continue; }; [[ $f == none ]] && f=""; echo "[xla_flags_ab] set $j round $i: ${f:-none}"
-  XLA_FLAGS="${XLA_FLAGS:-} $f" python3 bench/bench_octo.py --presets octo_base \
+  read -ra w <<< "${XLA_FLAGS:-} $f"  # XLA reads a blank XLA_FLAGS as a file name: unset, never blank
+  env -u XLA_FLAGS ${w[0]:+"XLA_FLAGS=${w[*]}"} python3 bench/bench_octo.py --presets octo_base \
     --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_xla_set${j}_$i.json" \
     || { rc=$?; echo "[xla_flags_ab] set $j round $i failed (rc=$rc)"; }; done; done; exit $rc' \
   "$R" "${XLA_AB_ROUNDS:-1}" "$XLA_AB"
@@ -101,7 +107,7 @@ stage xla_flags_ab $(( 75 * ${#xla_sets[@]} * ${XLA_AB_ROUNDS:-1} )) bash -c \
 # since 2026-12-24: 286-287 against autodiff's 313-315 ms on an H200) and as JAX's own (autodiff),
 # in fresh processes in turn (AB_WAYS, space-separated; AB_ROUNDS=2 rounds; a row ~58 s, 32-42 of
 # it compiling, on an H200), each JSON's meta.param_grads naming its way; a failed process is
-# logged and the rest still run. Owed: the same on an H100.
+# logged and the rest still run. On an H100 (2026-12-24, one round): 308.2 against 345.3 ms.
 # Alone:  ONLY=param_grads_ab DEADLINE=330 bash bench/gpu_rest.sh
 AB_WAYS=${AB_WAYS:-pos_dot autodiff}
 read -ra ab_ways <<< "$AB_WAYS"

@@ -188,6 +188,22 @@ def test_sac_cold_skips_a_flag_set_xla_rejects_and_keeps_the_callers_flags(devic
                for line in stdout.splitlines()), stdout
 
 
+def test_xla_flags_ab_gives_each_set_the_callers_flags_and_never_a_blank(device):
+  """Its "none" set once ran under XLA_FLAGS=" ", which XLA aborts on (2026-12-24, H100)."""
+  sets = "none; --xla_a=1 --xla_b=2 ;--xla_c"
+  for caller, want in ((None, [None, "--xla_a=1 --xla_b=2", "--xla_c"]),
+                       ("--xla_dump_to=/tmp/x", ["--xla_dump_to=/tmp/x",
+                                                 "--xla_dump_to=/tmp/x --xla_a=1 --xla_b=2",
+                                                 "--xla_dump_to=/tmp/x --xla_c"])):
+    env = {"ONLY": "xla_flags_ab", "XLA_AB": sets, **({"XLA_FLAGS": caller} if caller else {})}
+    stdout, calls = device("bench/gpu_rest.sh", **env)
+    runs = [c for c in calls if c["kind"] == "bench/bench_octo.py"]
+    assert [c["xla_flags"] for c in runs] == want, stdout
+    assert [Path(_flag(c["argv"], "--out")).name for c in runs] == [
+        f"bench_octo_b256_xla_set{j}_1.json" for j in range(3)]
+    assert "[xla_flags_ab] set 0 round 1: none" in stdout and "failed" not in stdout
+
+
 def test_stages_outside_only_or_the_deadline_are_skipped(device):
   stdout, calls = device("bench/gpu_sac_cold.sh", NAMES="shipped_1 noprefill_1",
                          ONLY="noprefill_1", SECS="30")
