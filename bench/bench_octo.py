@@ -65,6 +65,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
+from mjx_octo.compilation import sample_gemm  # noqa: E402
 from mjx_octo.config import write_json  # noqa: E402
 from mjx_octo.octo.components.param_grads import param_grads_impl  # noqa: E402
 
@@ -768,6 +769,7 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
           "peak_tflops": args.peak_tflops, "args": dict(vars(args)),
           "xla_flags": os.environ.get("XLA_FLAGS", ""),  # flag sweeps differ only here
           "param_grads": param_grads_impl(),  # $MJX_OCTO_PARAM_GRADS
+          "sample_gemm": sample_gemm(),  # $MJX_OCTO_SAMPLE_GEMM: the sampling rows' XLA options
           "anchor_official_octo_base_rtx4090_ms": ANCHOR_4090_MS,
           "goal_h100_latency_ms": GOAL_H100_MS,
           "notes": ["language as precomputed T5 embeddings: T5 is neither timed nor loaded",
@@ -775,7 +777,7 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
                     "latency = median of single block_until_ready'd sample_actions calls"]}
   log(f"device {dev.device_kind} ({dev.platform}), jax {jax.__version__}, "
       f"peak {args.peak_tflops:g} TFLOP/s for MFU, presets {args.presets}, "
-      f"param grads {param_grads_impl()}")
+      f"param grads {param_grads_impl()}, sample GEMM options {sample_gemm()}")
   kind = dev.device_kind
   if dev.platform == "gpu" and ("PCIe" in kind or not any(k in kind for k in ("H100", "H200"))):
     log(f"note: --peak-tflops {args.peak_tflops:g} is the H100 SXM bf16 dense peak; pass this "

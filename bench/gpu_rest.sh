@@ -78,7 +78,7 @@ stage norm_grads 120 python3 bench/bench_norm_grads.py --out "$R/bench_norm_grad
 # set (MLP_SETS, space-separated), since XLA's in-process autotuning cache ignores the options.
 # On an H100 (2026-12-24, docs/device_runs/2026-12-24e_h100_dart_octo_recipe_epilogues) cublas
 # gave the forward BIAS and BIAS_GELU epilogues (7.48 -> 5.70 ms) but training only BIAS ones
-# (19.57 -> 20.39 ms); triton_only was slower in all three ways. Each set took 49-97 s there.
+# (19.57 -> 20.39 ms); triton_only was slower in all three ways. A set took ~49 s there.
 # Alone:  ONLY=mlp_epilogue DEADLINE=300 bash bench/gpu_rest.sh
 stage mlp_epilogue 270 bash -c 'rc=0; for o in $1; do echo "[mlp_epilogue] $o"
   python3 bench/bench_mlp_epilogue.py --ways train,forward,forward_f32 --option-sets "$o" \
@@ -117,6 +117,21 @@ stage param_grads_ab $(( 75 * ${#ab_ways[@]} * ${AB_ROUNDS:-2} )) bash -c \
     --presets octo_base --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_${g}_$i.json" \
     || { rc=$?; echo "[param_grads_ab] $g $i failed (rc=$rc)"; }; done; done; exit $rc' \
   "$R" "${AB_ROUNDS:-2}" "$AB_WAYS"
+# octo-base's sampling rows with the two GEMM options given to the sampling program's own compile
+# ($MJX_OCTO_SAMPLE_GEMM=cublaslt, mjx_octo/compilation.py) against XLA's defaults, in fresh
+# processes in turn (SG_WAYS, space-separated; SG_ROUNDS=2 rounds; a process ~20-30 s on an
+# H100), each JSON's meta.sample_gemm naming its set. Set process-wide as XLA_FLAGS on an H100
+# (2026-12-24) the options gave b256 sampling 2,727 samples/s against 2,430 and 2,429.
+# Alone:  ONLY=sample_gemm_ab DEADLINE=200 bash bench/gpu_rest.sh
+SG_WAYS=${SG_WAYS:-default cublaslt}
+read -ra sg_ways <<< "$SG_WAYS"
+stage sample_gemm_ab $(( 40 * ${#sg_ways[@]} * ${SG_ROUNDS:-2} )) bash -c \
+  'rc=0; for i in $(seq "$1"); do for g in $2; do
+  echo "[sample_gemm_ab] $g $i"; MJX_OCTO_SAMPLE_GEMM=$g python3 bench/bench_octo.py \
+    --presets octo_base --rows sample_latency:1:bf16:cudnn,sample_throughput:256:bf16:cudnn \
+    --out "$0/bench_octo_sample_${g}_$i.json" \
+    || { rc=$?; echo "[sample_gemm_ab] $g $i failed (rc=$rc)"; }; done; done; exit $rc' \
+  "$R" "${SG_ROUNDS:-2}" "$SG_WAYS"
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
@@ -131,8 +146,8 @@ pack
 echo; echo "[gpu_rest] stages:"; cat $R/stages.txt
 for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA compile" \
   $R/logs/$f.log 2>/dev/null | cut -c1-300; done
-for f in param_grads_ab xla_flags_ab; do echo "--- $f runs"
-  grep -h "^\[$f\]\|^| train step" $R/logs/$f.log 2>/dev/null | cut -c1-160; done
+for f in param_grads_ab xla_flags_ab sample_gemm_ab; do echo "--- $f runs"
+  grep -h "^\[$f\]\|^| train step\|^| sample" $R/logs/$f.log 2>/dev/null | cut -c1-160; done
 for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join norm_grads mlp_epilogue xla_flags_ab \
-  param_grads_ab render demos_10k demos; do
+  param_grads_ab sample_gemm_ab render demos_10k demos; do
   echo "--- $f"; tail -n 12 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import os
 import threading
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,35 @@ TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 LOWER_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: "lower"}
+
+
+# XLA's options for the programs that only sample (no backward pass), by $MJX_OCTO_SAMPLE_GEMM.
+# With Triton's GEMMs off and cuBLASLt on, XLA folds the MLP's bias and GELU into the GEMMs'
+# epilogues; on an H100 (2026-12-24, docs/BENCHMARKS.md, the MFU row) that cut two MLP blocks'
+# forward pass by 24% and, set process-wide, octo-base's b256 sampling 12% faster, while the
+# train step, whose GEMMs keep their pre-activations for the backward pass, was unchanged. So the
+# options go to the sampling programs' own compiles, never the train step's. Off by default until
+# that per-program use is measured on a GPU (bench/gpu_rest.sh, sample_gemm_ab).
+SAMPLE_GEMM_ENV = "MJX_OCTO_SAMPLE_GEMM"
+SAMPLE_GEMM_OPTIONS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "cublaslt": {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True},
+}
+
+
+def sample_gemm() -> str:
+  """The sampling programs' GEMM option set: $MJX_OCTO_SAMPLE_GEMM, "default" where unset."""
+  name = os.environ.get(SAMPLE_GEMM_ENV, "").strip() or "default"
+  if name not in SAMPLE_GEMM_OPTIONS:
+    raise ValueError(f"${SAMPLE_GEMM_ENV}={name!r}: expected one of "
+                     f"{sorted(SAMPLE_GEMM_OPTIONS)}")
+  return name
+
+
+def gemm_compiler_options(name: str) -> dict[str, Any] | None:
+  """``jax.jit(..., compiler_options=)`` for the option set ``name`` (None: XLA's defaults). The
+  CPU compiler accepts the GPU options and ignores them."""
+  return dict(SAMPLE_GEMM_OPTIONS[name]) or None
 
 
 THREEFRY_KERNEL_TARGET = "threefry2x32_ffi"  # the kernel's custom-call name, after a platform prefix

@@ -37,6 +37,7 @@ def record(kind):
   with open(os.environ["FAKE_PY_LOG"], "a") as f:
     f.write(json.dumps({{"kind": kind, "argv": argv,
                         "xla_flags": os.environ.get("XLA_FLAGS"),
+                        "sample_gemm": os.environ.get("MJX_OCTO_SAMPLE_GEMM"),
                         "eval_once": os.environ.get("MJX_OCTO_BRAX_EVAL_ONCE")}}) + "\\n")
 if argv[:1] == ["-m"] and argv[1].startswith("train.") or argv[0].startswith("bench/"):
   kind = argv[1] if argv[0] == "-m" else argv[0]
@@ -202,6 +203,16 @@ def test_xla_flags_ab_gives_each_set_the_callers_flags_and_never_a_blank(device)
     assert [Path(_flag(c["argv"], "--out")).name for c in runs] == [
         f"bench_octo_b256_xla_set{j}_1.json" for j in range(3)]
     assert "[xla_flags_ab] set 0 round 1: none" in stdout and "failed" not in stdout
+
+
+def test_sample_gemm_ab_runs_each_set_in_turn_in_its_own_process(device):
+  stdout, calls = device("bench/gpu_rest.sh", ONLY="sample_gemm_ab", SG_ROUNDS="2")
+  runs = [c for c in calls if c["kind"] == "bench/bench_octo.py"]
+  assert [(c["sample_gemm"], Path(_flag(c["argv"], "--out")).name) for c in runs] == [
+      (g, f"bench_octo_sample_{g}_{i}.json") for i in (1, 2) for g in ("default", "cublaslt")]
+  assert all(_flag(c["argv"], "--rows").startswith("sample_latency:1:") for c in runs)
+  assert all(c["xla_flags"] is None for c in runs)  # per-program options, not XLA_FLAGS
+  assert "sample_gemm_ab rc=0" in stdout
 
 
 def test_stages_outside_only_or_the_deadline_are_skipped(device):

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_octo.compilation import gemm_compiler_options, sample_gemm
 from mjx_octo.finetune.config import SAMPLERS
 from mjx_octo.finetune.resize import check_resizable, describe, image_sizes_of, resize_cameras
 
@@ -91,7 +92,8 @@ def ensemble_weights(horizon: int, t: jax.Array, exp_weight: float) -> jax.Array
 def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
                  clip_x0: float | None, num_samples: int = 1, proprio_dim: int = 0,
                  ensemble: float | None = None):
-  cache_key = (id(module), window, k, cams, clip_x0, num_samples, proprio_dim, ensemble)
+  gemm = sample_gemm()  # $MJX_OCTO_SAMPLE_GEMM: the XLA options this program compiles with
+  cache_key = (id(module), window, k, cams, clip_x0, num_samples, proprio_dim, ensemble, gemm)
   hit = _PROGRAMS.get(cache_key)
   if hit is not None and hit[0] is module:
     return hit[1]
@@ -137,7 +139,8 @@ def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
     return new_carry, action
 
   # The carry (N frame histories) is reused in place where the backend can donate.
-  fn = jax.jit(act, donate_argnums=(3,) if jax.default_backend() != "cpu" else ())
+  fn = jax.jit(act, donate_argnums=(3,) if jax.default_backend() != "cpu" else (),
+               compiler_options=gemm_compiler_options(gemm))
   _PROGRAMS[cache_key] = (module, fn)
   return fn
 

@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from mjx_octo.compat import env_switched_off
-from mjx_octo.compilation import threefry_gpu_kernel
+from mjx_octo.compilation import gemm_compiler_options, sample_gemm, threefry_gpu_kernel
 from mjx_octo.octo import checkpoint as ckpt
 from mjx_octo.octo import hf_config
 from mjx_octo.octo.components.tokenizers import LanguageTokenizer, is_precomputed_language
@@ -359,10 +359,13 @@ class OctoModel:
 
   # ---- running ----------------------------------------------------------------------------
 
-  def _jit(self, name: str, fn: Any, static_argnames: Sequence[str] = ()) -> Any:
-    key = (name, id(self.module))  # a replaced module must not reuse another's program
+  def _jit(self, name: str, fn: Any, static_argnames: Sequence[str] = (),
+           compile_as: str = "default") -> Any:
+    """``compile_as`` names a compilation.SAMPLE_GEMM_OPTIONS set, part of the program's key."""
+    key = (name, id(self.module), compile_as)  # a replaced module must not reuse another's program
     if key not in self._cache:
-      self._cache[key] = jax.jit(fn, static_argnames=tuple(static_argnames))
+      self._cache[key] = jax.jit(fn, static_argnames=tuple(static_argnames),
+                                 compiler_options=gemm_compiler_options(compile_as))
     return self._cache[key]
 
   def _check_inputs(self, observations: Data, tasks: Data) -> None:
@@ -429,7 +432,8 @@ class OctoModel:
       return actions
 
     fn = self._jit("sample_actions", sample,
-                   ("train", "argmax", "sample_shape", "temperature", "head", "kind", "clip_x0"))
+                   ("train", "argmax", "sample_shape", "temperature", "head", "kind", "clip_x0"),
+                   compile_as=sample_gemm())
     return fn(self.params, observations, tasks, timestep_pad_mask, rng, noise, stats, train=train,
               argmax=argmax, sample_shape=tuple(sample_shape), temperature=temperature,
               head=head, kind=kind, clip_x0=None if clip_x0 is None else float(clip_x0))
