@@ -31,10 +31,11 @@ _PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: 
 # XLA's options for the programs that only sample (no backward pass), by $MJX_OCTO_SAMPLE_GEMM.
 # With Triton's GEMMs off and cuBLASLt on, XLA folds the MLP's bias and GELU into the GEMMs'
 # epilogues; on an H100 (2026-12-24, docs/BENCHMARKS.md, the MFU row) that cut two MLP blocks'
-# forward pass by 24% and, set process-wide, octo-base's b256 sampling 12% faster, while the
-# train step, whose GEMMs keep their pre-activations for the backward pass, was unchanged. So the
-# options go to the sampling programs' own compiles, never the train step's. Off by default until
-# that per-program use is measured on a GPU (bench/gpu_rest.sh, sample_gemm_ab).
+# forward pass by 24% and, set process-wide, gave octo-base's b256 sampling 12% more samples/s,
+# while the train step, whose GEMMs keep their pre-activations for the backward pass, was
+# unchanged. So the options go to the sampling programs' own compiles, never the train step's.
+# Off by default until that per-program use is measured on a GPU (bench/gpu_rest.sh,
+# sample_gemm_ab).
 SAMPLE_GEMM_ENV = "MJX_OCTO_SAMPLE_GEMM"
 SAMPLE_GEMM_OPTIONS: dict[str, dict[str, Any]] = {
     "default": {},
