@@ -98,7 +98,8 @@ stage xla_flags_ab $(( 75 * ${#xla_sets[@]} * ${XLA_AB_ROUNDS:-1} )) bash -c \
   'rc=0; IFS=";" read -ra sets <<< "$2"; for i in $(seq "$1"); do for j in "${!sets[@]}"; do
   read -r f <<< "${sets[$j]}"; [[ -z $f ]] && { echo "[xla_flags_ab] set $j is blank"; rc=2
   continue; }; [[ $f == none ]] && f=""; echo "[xla_flags_ab] set $j round $i: ${f:-none}"
-  read -ra w <<< "${XLA_FLAGS:-} $f"  # XLA reads a blank XLA_FLAGS as a file name: unset, never blank
+  # every line of the flags; XLA reads a blank XLA_FLAGS as a file name: unset, never blank
+  read -rd "" -a w <<< "${XLA_FLAGS:-} $f" || :
   env -u XLA_FLAGS ${w[0]:+"XLA_FLAGS=${w[*]}"} python3 bench/bench_octo.py --presets octo_base \
     --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_xla_set${j}_$i.json" \
     || { rc=$?; echo "[xla_flags_ab] set $j round $i failed (rc=$rc)"; }; done; done; exit $rc' \
@@ -119,14 +120,18 @@ stage param_grads_ab $(( 75 * ${#ab_ways[@]} * ${AB_ROUNDS:-2} )) bash -c \
   "$R" "${AB_ROUNDS:-2}" "$AB_WAYS"
 # octo-base's sampling rows with the two GEMM options given to the sampling program's own compile
 # ($MJX_OCTO_SAMPLE_GEMM=cublaslt, mjx_octo/compilation.py) against XLA's defaults, in fresh
-# processes in turn (SG_WAYS, space-separated; SG_ROUNDS=2 rounds; a process ~20-30 s on an
-# H100), each JSON's meta.sample_gemm naming its set. Set process-wide as XLA_FLAGS on an H100
-# (2026-12-24) the options gave b256 sampling 2,727 samples/s against 2,430 and 2,429.
+# processes in turn (SG_WAYS, space-separated; SG_ROUNDS=2 rounds, the second in reverse order;
+# a process ~30-40 s of wall on an H100), each JSON's meta.sample_gemm naming its set. Set
+# process-wide as XLA_FLAGS on an H100 (2026-12-24) the options gave b256 sampling 2,727
+# samples/s against 2,430 and 2,429. Each process compiles only sampling programs, so a process
+# that also compiles the train step under XLA's defaults (train.octo_ft's in-training eval) is
+# not what this measures: XLA's in-process autotuning cache ignores compile options.
 # Alone:  ONLY=sample_gemm_ab DEADLINE=200 bash bench/gpu_rest.sh
 SG_WAYS=${SG_WAYS:-default cublaslt}
 read -ra sg_ways <<< "$SG_WAYS"
-stage sample_gemm_ab $(( 40 * ${#sg_ways[@]} * ${SG_ROUNDS:-2} )) bash -c \
-  'rc=0; for i in $(seq "$1"); do for g in $2; do
+stage sample_gemm_ab $(( 45 * ${#sg_ways[@]} * ${SG_ROUNDS:-2} )) bash -c \
+  'rc=0; for i in $(seq "$1"); do ways=$2; (( i % 2 )) || ways=$(printf "%s\n" $2 | tac | xargs)
+  for g in $ways; do
   echo "[sample_gemm_ab] $g $i"; MJX_OCTO_SAMPLE_GEMM=$g python3 bench/bench_octo.py \
     --presets octo_base --rows sample_latency:1:bf16:cudnn,sample_throughput:256:bf16:cudnn \
     --out "$0/bench_octo_sample_${g}_$i.json" \

@@ -18,6 +18,7 @@ import jax
 import jax.monitoring
 
 from mjx_octo.compat import OFF_WORDS
+from mjx_octo.config import ConfigError
 
 # JAX's own event names (jax._src.dispatch); backend compile is the XLA part, the
 # other two are tracing to a jaxpr and lowering it to StableHLO.
@@ -47,7 +48,7 @@ def sample_gemm() -> str:
   """The sampling programs' GEMM option set: $MJX_OCTO_SAMPLE_GEMM, "default" where unset."""
   name = os.environ.get(SAMPLE_GEMM_ENV, "").strip() or "default"
   if name not in SAMPLE_GEMM_OPTIONS:
-    raise ValueError(f"${SAMPLE_GEMM_ENV}={name!r}: expected one of "
+    raise ConfigError(f"${SAMPLE_GEMM_ENV}={name!r}: expected one of "
                      f"{sorted(SAMPLE_GEMM_OPTIONS)}")
   return name
 

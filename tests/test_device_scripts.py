@@ -195,7 +195,10 @@ def test_xla_flags_ab_gives_each_set_the_callers_flags_and_never_a_blank(device)
   for caller, want in ((None, [None, "--xla_a=1 --xla_b=2", "--xla_c"]),
                        ("--xla_dump_to=/tmp/x", ["--xla_dump_to=/tmp/x",
                                                  "--xla_dump_to=/tmp/x --xla_a=1 --xla_b=2",
-                                                 "--xla_dump_to=/tmp/x --xla_c"])):
+                                                 "--xla_dump_to=/tmp/x --xla_c"]),
+                       ("--xla_p=1\n--xla_q=2", ["--xla_p=1 --xla_q=2",  # every line kept
+                                                "--xla_p=1 --xla_q=2 --xla_a=1 --xla_b=2",
+                                                "--xla_p=1 --xla_q=2 --xla_c"])):
     env = {"ONLY": "xla_flags_ab", "XLA_AB": sets, **({"XLA_FLAGS": caller} if caller else {})}
     stdout, calls = device("bench/gpu_rest.sh", **env)
     runs = [c for c in calls if c["kind"] == "bench/bench_octo.py"]
@@ -208,8 +211,9 @@ def test_xla_flags_ab_gives_each_set_the_callers_flags_and_never_a_blank(device)
 def test_sample_gemm_ab_runs_each_set_in_turn_in_its_own_process(device):
   stdout, calls = device("bench/gpu_rest.sh", ONLY="sample_gemm_ab", SG_ROUNDS="2")
   runs = [c for c in calls if c["kind"] == "bench/bench_octo.py"]
+  order = {1: ("default", "cublaslt"), 2: ("cublaslt", "default")}  # the second round reversed
   assert [(c["sample_gemm"], Path(_flag(c["argv"], "--out")).name) for c in runs] == [
-      (g, f"bench_octo_sample_{g}_{i}.json") for i in (1, 2) for g in ("default", "cublaslt")]
+      (g, f"bench_octo_sample_{g}_{i}.json") for i in (1, 2) for g in order[i]]
   assert all(_flag(c["argv"], "--rows").startswith("sample_latency:1:") for c in runs)
   assert all(c["xla_flags"] is None for c in runs)  # per-program options, not XLA_FLAGS
   assert "sample_gemm_ab rc=0" in stdout

@@ -5,6 +5,8 @@ options reach XLA's compile."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -58,7 +60,13 @@ def test_sample_actions_compiles_once_per_option_set(micro_model, monkeypatch):
   assert sets == ["cublaslt", "default"]
   model.sample_actions(obs, tasks, rng=key)  # the same set again: no new program
   assert sorted(k[2] for k in model._cache if k[0] == "sample_actions") == sets
-  assert asked == ["default", "cublaslt"]  # once each (the default's may be an earlier test's)
+  assert asked == ["default", "cublaslt"]  # a program each, compiled once
+
+  fresh = dataclasses.replace(model, _cache=type(model._cache)())  # the fixture's programs kept
+  monkeypatch.setitem(compilation.SAMPLE_GEMM_OPTIONS, "bogus", BOGUS)
+  monkeypatch.setenv(SAMPLE_GEMM_ENV, "bogus")
+  with pytest.raises(Exception, match="xla_mjx_octo_no_such_option"):
+    fresh.sample_actions(obs, tasks, rng=key)
 
 
 def test_the_eval_policy_step_compiles_with_the_option_set(monkeypatch):
@@ -70,18 +78,37 @@ def test_the_eval_policy_step_compiles_with_the_option_set(monkeypatch):
             "image_primary": np.arange(96, dtype=np.uint8).reshape(2, 4, 4, 3),
             "image_wrist": np.zeros((2, 2, 2, 3), np.uint8)}
 
-  def act(gemm):
+  module = FakeModule()
+
+  def policy(gemm):
     if gemm is None:
       monkeypatch.delenv(SAMPLE_GEMM_ENV, raising=False)
     else:
       monkeypatch.setenv(SAMPLE_GEMM_ENV, gemm)
-    pol = OctoPolicy(FakeModule(), {}, {}, np.zeros(7), np.full(7, 1e-3), window=2,
-                     action_horizon=4, action_dim=7, image_shapes=shapes)
+    return OctoPolicy(module, {}, {}, np.zeros(7), np.full(7, 1e-3), window=2, action_horizon=4,
+                      action_dim=7, image_shapes=shapes)
+
+  def act(pol):
     return np.asarray(pol.act(pol.init_carry(2), frames, jax.random.PRNGKey(0))[1])
 
-  module_programs = lambda: {k[-1] for k in policy_mod._PROGRAMS}
-  np.testing.assert_array_equal(act("cublaslt"), act(None))
-  assert {"default", "cublaslt"} <= module_programs()
+  plain, folded = policy(None), policy("cublaslt")
+  assert folded._act is not plain._act and policy("cublaslt")._act is folded._act
+  assert "sample_gemm" not in plain.info and folded.info["sample_gemm"] == "cublaslt"
+  np.testing.assert_array_equal(act(folded), act(plain))
   monkeypatch.setitem(compilation.SAMPLE_GEMM_OPTIONS, "bogus", BOGUS)
   with pytest.raises(Exception, match="xla_mjx_octo_no_such_option"):
-    act("bogus")
+    act(policy("bogus"))
+  for key in [k for k in policy_mod._PROGRAMS if k[-1] == "bogus"]:
+    del policy_mod._PROGRAMS[key]  # no uncompilable program left for a later test
+
+
+def test_a_bad_option_set_stops_the_entry_points_before_they_write(monkeypatch, tmp_path):
+  from train import eval as eval_cli
+  from train import octo_ft
+
+  monkeypatch.setenv(SAMPLE_GEMM_ENV, "cublas")
+  for name, main, args in (("train.eval", eval_cli.main, ["--policy", "random", "--seeds", "0"]),
+                           ("train.octo_ft", octo_ft.main, [])):
+    with pytest.raises(SystemExit, match=rf"{name}: \$MJX_OCTO_SAMPLE_GEMM='cublas'"):
+      main([*args, "--out", str(tmp_path / name)])
+    assert not (tmp_path / name).exists()

@@ -165,7 +165,14 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   from mjx_octo.evaluation.policies import build_policy, list_checkpoints, policy_info
   from mjx_octo.evaluation.stats import pooled_stats
 
+  from mjx_octo.compilation import sample_gemm
+  from mjx_octo.config import ConfigError
+
   t_start = time.perf_counter()
+  try:
+    sample_gemm()  # a bad $MJX_OCTO_SAMPLE_GEMM fails before any env or model is built
+  except ConfigError as e:
+    raise SystemExit(f"train.eval: {e}") from e
   seeds = parse_seeds(cfg.seeds)
   if cfg.num_envs < 1:
     raise SystemExit(f"--num-envs must be >= 1, got {cfg.num_envs}")

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_octo.compilation import enable_compile_cache
+from mjx_octo.compilation import enable_compile_cache, sample_gemm
 from mjx_octo.config import cli, to_dict, write_json, write_text_atomic
 from mjx_octo.finetune import checkpointing as ckpt_lib
 from mjx_octo.finetune import data as data_lib
@@ -425,6 +425,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   _setup_logging()
   t_start = time.perf_counter()
   cfg.validate()
+  if (gemm := sample_gemm()) != "default":  # a bad $MJX_OCTO_SAMPLE_GEMM fails here, not at the eval
+    log.info("sampling programs (the eval policy's step) compile with XLA option set %r", gemm)
   enable_compile_cache(cfg.compile_cache)
   parallel.maybe_initialize_distributed()
   mesh = parallel.make_mesh()

@@ -91,8 +91,8 @@ def ensemble_weights(horizon: int, t: jax.Array, exp_weight: float) -> jax.Array
 
 def _act_program(module: Any, window: int, k: int, cams: tuple[str, ...],
                  clip_x0: float | None, num_samples: int = 1, proprio_dim: int = 0,
-                 ensemble: float | None = None):
-  gemm = sample_gemm()  # $MJX_OCTO_SAMPLE_GEMM: the XLA options this program compiles with
+                 ensemble: float | None = None, gemm: str = "default"):
+  """``gemm`` names the compilation.SAMPLE_GEMM_OPTIONS set the program compiles with."""
   cache_key = (id(module), window, k, cams, clip_x0, num_samples, proprio_dim, ensemble, gemm)
   hit = _PROGRAMS.get(cache_key)
   if hit is not None and hit[0] is module:
@@ -211,9 +211,10 @@ class OctoPolicy:
                  "sampler": sampler, **({"num_samples": self.num_samples} if self.num_samples > 1
                                         else {}),
                  **({"ensemble_exp_weight": ensemble} if ensemble is not None else {}),
+                 **({"sample_gemm": gemm} if (gemm := sample_gemm()) != "default" else {}),
                  **dict(info or {})}
     self._act = _act_program(module, self.window, self.k, tuple(sorted(self.image_shapes)),
-                             clip_x0, self.num_samples, self.proprio_dim, self.ensemble)
+                             clip_x0, self.num_samples, self.proprio_dim, self.ensemble, gemm)
     self._resize_logged: set[str] = set()
 
   def init_carry(self, num_envs: int) -> dict[str, Any]:
