@@ -200,7 +200,7 @@ def test_shipped_presets_plan(name):
         (g, str(seed)) for g in want for seed in (0, 1, 2)]
     assert optims == [want[s["variant"]["group"]] for s in steps]
     assert optims[0] != optims[3] and optims[3].clip_grad_norm == 1.0
-  if name == "finding_dart_recipe":  # finding_recipe's optimisers on finding_train_seed's DART demos
+  if name == "finding_dart_recipe":  # finding_recipe's optimisers, finding_train_seed's DART demos
     assert len({s["demos_dir"] for s in steps}) == 1
     assert {_value(s["demos_args"], "--action-noise") for s in steps} == {"1.0"}
     recipe = F.plan(cli(F.FindingsConfig, ["--preset", "finding_recipe"]))

@@ -425,7 +425,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   _setup_logging()
   t_start = time.perf_counter()
   cfg.validate()
-  if (gemm := sample_gemm()) != "default":  # a bad $MJX_OCTO_SAMPLE_GEMM fails here, not at the eval
+  if (gemm := sample_gemm()) != "default":  # a bad $MJX_OCTO_SAMPLE_GEMM fails here, not in eval
     log.info("sampling programs (the eval policy's step) compile with XLA option set %r", gemm)
   enable_compile_cache(cfg.compile_cache)
   parallel.maybe_initialize_distributed()
