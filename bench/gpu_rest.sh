@@ -104,20 +104,28 @@ stage xla_flags_ab $(( 75 * ${#xla_sets[@]} * ${XLA_AB_ROUNDS:-1} )) bash -c \
     --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_xla_set${j}_$i.json" \
     || { rc=$?; echo "[xla_flags_ab] set $j round $i failed (rc=$rc)"; }; done; done; exit $rc' \
   "$R" "${XLA_AB_ROUNDS:-1}" "$XLA_AB"
+# stage_env_ab NAME VAR WAYS ROUNDS SECS ROWS STEM REVERSE: octo-base's ROWS in a fresh
+# bench_octo.py process per way of WAYS (space-separated) under VAR=way, ROUNDS rounds (the even
+# ones in reverse order where REVERSE is 1), SECS a process; a failed process is logged and the
+# rest still run. JSONs: $R/STEM_<way>_<round>.json.
+stage_env_ab() {
+  local ways; read -ra ways <<< "$3"
+  stage "$1" $(( $5 * ${#ways[@]} * $4 )) bash -c 'rc=0
+    for i in $(seq "$4"); do order=$3
+      (( $8 && i % 2 == 0 )) && order=$(printf "%s\n" $3 | tac | xargs)
+      for g in $order; do echo "[$1] $g $i"
+        env "$2=$g" python3 bench/bench_octo.py --presets octo_base --rows "$6" \
+          --out "$0/$7_${g}_$i.json" || { rc=$?; echo "[$1] $g $i failed (rc=$rc)"; }
+      done; done; exit $rc' "$R" "$@"
+}
 # the b256 step with the positional embeddings' gradients as dots with ones (pos_dot, the default
 # since 2026-12-24: 286-287 against autodiff's 313-315 ms on an H200) and as JAX's own (autodiff),
 # in fresh processes in turn (AB_WAYS, space-separated; AB_ROUNDS=2 rounds; a row ~58 s, 32-42 of
 # it compiling, on an H200), each JSON's meta.param_grads naming its way; a failed process is
 # logged and the rest still run. On an H100 (2026-12-24, one round): 308.2 against 345.3 ms.
 # Alone:  ONLY=param_grads_ab DEADLINE=330 bash bench/gpu_rest.sh
-AB_WAYS=${AB_WAYS:-pos_dot autodiff}
-read -ra ab_ways <<< "$AB_WAYS"
-stage param_grads_ab $(( 75 * ${#ab_ways[@]} * ${AB_ROUNDS:-2} )) bash -c \
-  'rc=0; for i in $(seq "$1"); do for g in $2; do
-  echo "[param_grads_ab] $g $i"; MJX_OCTO_PARAM_GRADS=$g python3 bench/bench_octo.py \
-    --presets octo_base --rows train:256:bf16:cudnn --out "$0/bench_octo_b256_${g}_$i.json" \
-    || { rc=$?; echo "[param_grads_ab] $g $i failed (rc=$rc)"; }; done; done; exit $rc' \
-  "$R" "${AB_ROUNDS:-2}" "$AB_WAYS"
+stage_env_ab param_grads_ab MJX_OCTO_PARAM_GRADS "${AB_WAYS:-pos_dot autodiff}" \
+  "${AB_ROUNDS:-2}" 75 train:256:bf16:cudnn bench_octo_b256 0
 # octo-base's sampling rows with the two GEMM options given to the sampling program's own compile
 # ($MJX_OCTO_SAMPLE_GEMM=cublaslt, mjx_octo/compilation.py) against XLA's defaults, in fresh
 # processes in turn (SG_WAYS, space-separated; SG_ROUNDS=2 rounds, the second in reverse order;
@@ -127,16 +135,9 @@ stage param_grads_ab $(( 75 * ${#ab_ways[@]} * ${AB_ROUNDS:-2} )) bash -c \
 # that also compiles the train step under XLA's defaults (train.octo_ft's in-training eval) is
 # not what this measures: XLA's in-process autotuning cache ignores compile options.
 # Alone:  ONLY=sample_gemm_ab DEADLINE=200 bash bench/gpu_rest.sh
-SG_WAYS=${SG_WAYS:-default cublaslt}
-read -ra sg_ways <<< "$SG_WAYS"
-stage sample_gemm_ab $(( 45 * ${#sg_ways[@]} * ${SG_ROUNDS:-2} )) bash -c \
-  'rc=0; for i in $(seq "$1"); do ways=$2; (( i % 2 )) || ways=$(printf "%s\n" $2 | tac | xargs)
-  for g in $ways; do
-  echo "[sample_gemm_ab] $g $i"; MJX_OCTO_SAMPLE_GEMM=$g python3 bench/bench_octo.py \
-    --presets octo_base --rows sample_latency:1:bf16:cudnn,sample_throughput:256:bf16:cudnn \
-    --out "$0/bench_octo_sample_${g}_$i.json" \
-    || { rc=$?; echo "[sample_gemm_ab] $g $i failed (rc=$rc)"; }; done; done; exit $rc' \
-  "$R" "${SG_ROUNDS:-2}" "$SG_WAYS"
+stage_env_ab sample_gemm_ab MJX_OCTO_SAMPLE_GEMM "${SG_WAYS:-default cublaslt}" \
+  "${SG_ROUNDS:-2}" 45 sample_latency:1:bf16:cudnn,sample_throughput:256:bf16:cudnn \
+  bench_octo_sample 1
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json

@@ -38,6 +38,7 @@ def record(kind):
     f.write(json.dumps({{"kind": kind, "argv": argv,
                         "xla_flags": os.environ.get("XLA_FLAGS"),
                         "sample_gemm": os.environ.get("MJX_OCTO_SAMPLE_GEMM"),
+                        "param_grads": os.environ.get("MJX_OCTO_PARAM_GRADS"),
                         "eval_once": os.environ.get("MJX_OCTO_BRAX_EVAL_ONCE")}}) + "\\n")
 if argv[:1] == ["-m"] and argv[1].startswith("train.") or argv[0].startswith("bench/"):
   kind = argv[1] if argv[0] == "-m" else argv[0]
@@ -216,7 +217,18 @@ def test_sample_gemm_ab_runs_each_set_in_turn_in_its_own_process(device):
       (g, f"bench_octo_sample_{g}_{i}.json") for i in (1, 2) for g in order[i]]
   assert all(_flag(c["argv"], "--rows").startswith("sample_latency:1:") for c in runs)
   assert all(c["xla_flags"] is None for c in runs)  # per-program options, not XLA_FLAGS
-  assert "sample_gemm_ab rc=0" in stdout
+  assert all(c["param_grads"] is None for c in runs)
+  assert "sample_gemm_ab rc=0" in stdout and "limit=180s" in stdout
+
+
+def test_param_grads_ab_runs_each_way_in_turn_in_the_same_order_each_round(device):
+  stdout, calls = device("bench/gpu_rest.sh", ONLY="param_grads_ab")
+  runs = [c for c in calls if c["kind"] == "bench/bench_octo.py"]
+  assert [(c["param_grads"], Path(_flag(c["argv"], "--out")).name) for c in runs] == [
+      (g, f"bench_octo_b256_{g}_{i}.json") for i in (1, 2) for g in ("pos_dot", "autodiff")]
+  assert {_flag(c["argv"], "--rows") for c in runs} == {"train:256:bf16:cudnn"}
+  assert all(c["sample_gemm"] is None for c in runs)
+  assert "param_grads_ab rc=0" in stdout and "limit=300s" in stdout
 
 
 def test_stages_outside_only_or_the_deadline_are_skipped(device):
