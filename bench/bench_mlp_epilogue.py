@@ -69,13 +69,14 @@ import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from bench_norm_grads import (DTYPES, check_dtype_and_timing, comma_choices,  # noqa: E402
                               matmuls, time_in_turns)
 from hlo_fusions import epilogues, gemm_calls  # noqa: E402
+from mjx_octo.compilation import SAMPLE_GEMM_OPTIONS  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
 from mjx_octo.octo.components.transformer import MlpBlock  # noqa: E402
 
 WAYS = ("train", "train_no_bias", "forward", "forward_f32")
 OPTION_SETS: dict[str, dict[str, bool]] = {
     "default": {},
-    "cublas": {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True},
+    "cublas": SAMPLE_GEMM_OPTIONS["cublaslt"],  # the sampling programs' opt-in set
     "triton_only": {"xla_gpu_cublas_fallback": False},
     "no_triton_any": {"xla_gpu_triton_gemm_any": False},
 }
