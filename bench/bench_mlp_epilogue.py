@@ -76,7 +76,7 @@ from mjx_octo.octo.components.transformer import MlpBlock  # noqa: E402
 WAYS = ("train", "train_no_bias", "forward", "forward_f32")
 OPTION_SETS: dict[str, dict[str, bool]] = {
     "default": {},
-    "cublas": SAMPLE_GEMM_OPTIONS["cublaslt"],  # the sampling programs' opt-in set
+    "cublas": SAMPLE_GEMM_OPTIONS["cublaslt"],  # the sampling programs' set on a GPU
     "triton_only": {"xla_gpu_cublas_fallback": False},
     "no_triton_any": {"xla_gpu_triton_gemm_any": False},
 }

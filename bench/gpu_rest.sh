@@ -131,7 +131,9 @@ stage_env_ab param_grads_ab MJX_OCTO_PARAM_GRADS "${AB_WAYS:-pos_dot autodiff}" 
 # processes in turn (SG_WAYS, space-separated; SG_ROUNDS=2 rounds, the second in reverse order;
 # a process ~30-40 s of wall on an H100), each JSON's meta.sample_gemm naming its set. Set
 # process-wide as XLA_FLAGS on an H100 (2026-12-24) the options gave b256 sampling 2,727
-# samples/s against 2,430 and 2,429. Each process compiles only sampling programs, so a process
+# samples/s against 2,430 and 2,429; this way on an H200 (2026-12-24) 2,837 and 2,818 against
+# 2,541 and 2,521, so they are the GPU's default since (each way here is named explicitly,
+# "default" being XLA's own). Each process compiles only sampling programs, so a process
 # that also compiles the train step under XLA's defaults (train.octo_ft's in-training eval) is
 # not what this measures: XLA's in-process autotuning cache ignores compile options.
 # Alone:  ONLY=sample_gemm_ab DEADLINE=200 bash bench/gpu_rest.sh

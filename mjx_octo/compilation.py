@@ -35,22 +35,30 @@ _PHASES = {BACKEND_COMPILE_EVENT: "compile", TRACE_EVENT: "trace", LOWER_EVENT: 
 # forward pass by 24% and, set process-wide, gave octo-base's b256 sampling 12% more samples/s,
 # while the train step, whose GEMMs keep their pre-activations for the backward pass, was
 # unchanged. So the options go to the sampling programs' own compiles, never the train step's.
-# Off by default until that per-program use is measured on a GPU (bench/gpu_rest.sh,
-# sample_gemm_ab).
+# Given that way on an H200 (sample_gemm_ab, 2026-12-24) they gave b256 sampling 11.7% more
+# samples/s and b1 latency no change, so they are the GPU's default; "default" is XLA's own.
 SAMPLE_GEMM_ENV = "MJX_OCTO_SAMPLE_GEMM"
 SAMPLE_GEMM_OPTIONS: dict[str, dict[str, Any]] = {
     "default": {},
     "cublaslt": {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True},
 }
+GPU_SAMPLE_GEMM = "cublaslt"  # the set where $MJX_OCTO_SAMPLE_GEMM is unset and JAX runs on a GPU
+
+
+def sample_gemm_asked() -> str | None:
+  """$MJX_OCTO_SAMPLE_GEMM, checked; None where unset. Starts no JAX backend, so a launcher can
+  check it before ``jax.distributed.initialize``, which must come first."""
+  name = os.environ.get(SAMPLE_GEMM_ENV, "").strip()
+  if name and name not in SAMPLE_GEMM_OPTIONS:
+    raise ConfigError(f"${SAMPLE_GEMM_ENV}={name!r}: expected one of "
+                     f"{sorted(SAMPLE_GEMM_OPTIONS)}")
+  return name or None
 
 
 def sample_gemm() -> str:
-  """The sampling programs' GEMM option set: $MJX_OCTO_SAMPLE_GEMM, "default" where unset."""
-  name = os.environ.get(SAMPLE_GEMM_ENV, "").strip() or "default"
-  if name not in SAMPLE_GEMM_OPTIONS:
-    raise ConfigError(f"${SAMPLE_GEMM_ENV}={name!r}: expected one of "
-                     f"{sorted(SAMPLE_GEMM_OPTIONS)}")
-  return name
+  """The sampling programs' GEMM option set: $MJX_OCTO_SAMPLE_GEMM; where unset,
+  ``GPU_SAMPLE_GEMM`` on a GPU and "default" (XLA's own options) elsewhere."""
+  return sample_gemm_asked() or (GPU_SAMPLE_GEMM if jax.default_backend() == "gpu" else "default")
 
 
 def gemm_compiler_options(name: str) -> dict[str, Any] | None:

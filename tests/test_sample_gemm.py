@@ -22,6 +22,7 @@ BOGUS = {"xla_mjx_octo_no_such_option": True}
 
 def test_the_option_set_comes_from_the_environment(monkeypatch):
   monkeypatch.delenv(SAMPLE_GEMM_ENV, raising=False)
+  monkeypatch.setattr(compilation.jax, "default_backend", lambda: "cpu")
   assert compilation.sample_gemm() == "default"
   assert compilation.gemm_compiler_options("default") is None
   monkeypatch.setenv(SAMPLE_GEMM_ENV, " cublaslt ")
@@ -32,6 +33,32 @@ def test_the_option_set_comes_from_the_environment(monkeypatch):
   with pytest.raises(ValueError, match=r"\$MJX_OCTO_SAMPLE_GEMM='cublas': expected one of "
                                        r"\['cublaslt', 'default'\]"):
     compilation.sample_gemm()
+
+
+def test_unset_means_the_folded_set_on_a_gpu_and_xla_s_own_elsewhere(monkeypatch):
+  monkeypatch.delenv(SAMPLE_GEMM_ENV, raising=False)
+  monkeypatch.setattr(compilation.jax, "default_backend", lambda: "gpu")
+  assert compilation.sample_gemm() == compilation.GPU_SAMPLE_GEMM == "cublaslt"
+  monkeypatch.setenv(SAMPLE_GEMM_ENV, "default")  # how a GPU run asks for XLA's own options
+  assert compilation.sample_gemm() == "default"
+  monkeypatch.setenv(SAMPLE_GEMM_ENV, " ")  # blank is unset
+  assert compilation.sample_gemm() == "cublaslt"
+  monkeypatch.setattr(compilation.jax, "default_backend", lambda: "cpu")
+  assert compilation.sample_gemm() == "default"
+
+
+def test_checking_the_variable_starts_no_backend(monkeypatch):
+  """train.octo_ft checks it before jax.distributed.initialize, which refuses a started one."""
+  def started():
+    raise AssertionError("a JAX backend was asked for")
+  monkeypatch.setattr(compilation.jax, "default_backend", started)
+  monkeypatch.delenv(SAMPLE_GEMM_ENV, raising=False)
+  assert compilation.sample_gemm_asked() is None
+  monkeypatch.setenv(SAMPLE_GEMM_ENV, "cublaslt")
+  assert compilation.sample_gemm_asked() == "cublaslt"
+  monkeypatch.setenv(SAMPLE_GEMM_ENV, "bogus")
+  with pytest.raises(ValueError, match=r"\$MJX_OCTO_SAMPLE_GEMM='bogus'"):
+    compilation.sample_gemm_asked()
 
 
 @pytest.fixture(scope="module")

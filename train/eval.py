@@ -165,12 +165,12 @@ def run(cfg: EvalConfig) -> dict[str, Any]:
   from mjx_octo.evaluation.policies import build_policy, list_checkpoints, policy_info
   from mjx_octo.evaluation.stats import pooled_stats
 
-  from mjx_octo.compilation import sample_gemm
+  from mjx_octo.compilation import sample_gemm_asked
   from mjx_octo.config import ConfigError
 
   t_start = time.perf_counter()
   try:
-    sample_gemm()  # a bad $MJX_OCTO_SAMPLE_GEMM fails before any env or model is built
+    sample_gemm_asked()  # a bad $MJX_OCTO_SAMPLE_GEMM fails before any env or model is built
   except ConfigError as e:
     raise SystemExit(f"train.eval: {e}") from e
   seeds = parse_seeds(cfg.seeds)

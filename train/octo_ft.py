@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_octo.compilation import enable_compile_cache, sample_gemm
+from mjx_octo.compilation import enable_compile_cache, sample_gemm, sample_gemm_asked
 from mjx_octo.config import cli, to_dict, write_json, write_text_atomic
 from mjx_octo.finetune import checkpointing as ckpt_lib
 from mjx_octo.finetune import data as data_lib
@@ -425,11 +425,12 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
   _setup_logging()
   t_start = time.perf_counter()
   cfg.validate()
-  if (gemm := sample_gemm()) != "default":  # a bad $MJX_OCTO_SAMPLE_GEMM fails here, not in eval
-    log.info("sampling programs (the eval policy's step) compile with XLA option set %r", gemm)
+  sample_gemm_asked()  # a bad $MJX_OCTO_SAMPLE_GEMM fails here, not in eval
   enable_compile_cache(cfg.compile_cache)
-  parallel.maybe_initialize_distributed()
+  parallel.maybe_initialize_distributed()  # before anything starts a JAX backend
   mesh = parallel.make_mesh()
+  if (gemm := sample_gemm()) != "default":
+    log.info("sampling programs (the eval policy's step) compile with XLA option set %r", gemm)
   per_device = parallel.check_batch_size(cfg.batch_size, mesh)
   out = Path(cfg.out)
   is_main = jax.process_index() == 0
