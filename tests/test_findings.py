@@ -210,9 +210,18 @@ def test_shipped_presets_plan(name):
     # from finding_train_seed's DART group, and each Octo run differs from finding_recipe's only
     # in its demos
     pathless = lambda s, out: [a.replace(out, "OUT") for a in s["ft_args"] if "/demos/" not in a]
+    out = lambda x: str(Path(x["ft_dir"]).parent)
     for mine, theirs in zip(steps, dart + recipe[3:]):
-      out = lambda x: str(Path(x["ft_dir"]).parent)
       assert pathless(mine, out(mine)) == pathless(theirs, out(theirs))
+    # Octo's optimiser also at seeds 3 and 4 (its first three runs spread widely): seed 2's run
+    # but for the seed
+    assert [(s["variant"]["group"], _value(s["ft_args"], "--seed")) for s in steps[5:]] == [
+        ("Octo's recipe", seed) for seed in ("2", "3", "4")]
+    def but_seed(s):
+      args = pathless(s, out(s))
+      i = args.index("--seed")
+      return args[:i] + args[i + 2:]
+    assert all(but_seed(s) == but_seed(steps[5]) for s in steps[6:])
     assert [_value(s["demos_args"], "--action-noise") for s in recipe] == [None] * 6
     assert steps[0]["demos_args"][4:] == dart[0]["demos_args"][4:]
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
