@@ -268,6 +268,33 @@ def test_gpu_findings_passes_findings_args_as_words_and_keeps_the_preset(device,
   assert call["argv"][-1] == "--no-progress" and "" not in call["argv"]  # no blank argument
 
 
+def test_eval_ab_runs_each_way_in_turn_on_the_same_checkpoint_and_seeds(device, tmp_path):
+  ckpt = tmp_path / "ft"
+  ckpt.mkdir()
+  stdout, calls = device("bench/gpu_eval_ab.sh", CKPT=str(ckpt), ROUNDS="2", SEEDS="0,1,2")
+  runs = [c for c in calls if c["kind"] == "train.eval"]
+  order = {1: ("default", "cublaslt"), 2: ("cublaslt", "default")}  # the second round reversed
+  assert [(c["sample_gemm"], Path(_flag(c["argv"], "--out")).name) for c in runs] == [
+      (g, f"{g}_{i}") for i in (1, 2) for g in order[i]]
+  for c in runs:
+    assert _flag(c["argv"], "--checkpoint") == str(ckpt) and _flag(c["argv"], "--seeds") == "0,1,2"
+    assert _flag(c["argv"], "--gl-backend") == "egl" and _flag(c["argv"], "--num-envs") == "256"
+    assert "--max-steps" not in c["argv"] and c["xla_flags"] is None
+  assert stdout.count("rc=0 took=") == 4 and "no summary (rc=0)" in stdout  # the stand-in's {}
+  assert (tmp_path / "out" / "eval_ab.tgz").is_file()
+  # a deadline too short for a process: each way is skipped, and the table says so
+  stdout, calls = device("bench/gpu_eval_ab.sh", CKPT=str(ckpt), DEADLINE="70")
+  assert not [c for c in calls if c["kind"] == "train.eval"]
+  assert stdout.count("skipped: too little DEADLINE left") == 2, stdout
+
+
+def test_eval_ab_refuses_a_missing_checkpoint_by_name(tmp_path):
+  env = {k: v for k, v in os.environ.items() if k in PASSED_ENV}
+  proc = subprocess.run(["bash", "bench/gpu_eval_ab.sh"], cwd=REPO, capture_output=True, text=True,
+                        env={**env, "OUT": str(tmp_path), "CKPT": str(tmp_path / "nope")})
+  assert proc.returncode == 2 and f"CKPT={tmp_path / 'nope'} is no checkpoint" in proc.stdout
+
+
 class _Parsed(BaseException):
   """Raised once a launch's flags have parsed: nothing of the launch itself runs."""
 
@@ -275,6 +302,7 @@ class _Parsed(BaseException):
 # Every device script, with the settings its owed or documented commands use.
 SCRIPT_SETTINGS = {
     "bench/gpu_all.sh": {},
+    "bench/gpu_eval_ab.sh": {"CKPT": "configs"},  # any path that exists: the launch only parses
     "bench/gpu_findings.sh": {"FINDING": "finding_num_demos", "FINDINGS_ARGS": "--only 100_demos"},
     "bench/gpu_ft.sh": {},
     "bench/gpu_ft_more.sh": {},
