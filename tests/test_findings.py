@@ -21,7 +21,7 @@ from train.eval import EvalConfig
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
            "finding_proprio", "finding_train_seed", "finding_recipe", "finding_dart_recipe",
-           "finding_cpu_smoke")
+           "finding_model_size", "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -224,6 +224,21 @@ def test_shipped_presets_plan(name):
     assert all(but_seed(s) == but_seed(steps[5]) for s in steps[6:])
     assert [_value(s["demos_args"], "--action-noise") for s in recipe] == [None] * 6
     assert steps[0]["demos_args"][4:] == dart[0]["demos_args"][4:]
+  if name == "finding_model_size":  # finding_train_seed's 300-demo runs, then octo-base's
+    assert len({s["demos_dir"] for s in steps}) == 1
+    plain = F.plan(cli(F.FindingsConfig, ["--preset", "finding_train_seed"]))[:3]
+    assert [s["variant"]["group"] for s in plain] == ["300 demos"] * 3
+    pathless = lambda s: [a.replace(str(Path(s["ft_dir"]).parent), "OUT") for a in s["ft_args"]
+                          if "/demos/" not in a]
+    assert [pathless(s) for s in steps[:3]] == [pathless(s) for s in plain]
+    assert steps[0]["demos_args"][4:] == plain[0]["demos_args"][4:]
+    assert [_value(s["ft_args"], "--model") for s in steps] == ["octo_small"] * 3 + ["octo_base"] * 3
+    for small, base in zip(steps[:3], steps[3:]):  # the same run but for the model
+      swap = [("octo_base" if a == "octo_small" else a) for a in pathless(small)]
+      assert swap == pathless(base)
+    assert F.models_run(cfg, [{"variant": s["variant"]["name"]} for s in steps]) == \
+        "octo_small / octo_base"
+    assert F.models_run(cfg, [{"variant": steps[4]["variant"]["name"]}]) == "octo_base"
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [_value(s["ft_args"], "--proprio") for s in steps] == ["none", "qpos"]

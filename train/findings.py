@@ -327,6 +327,13 @@ def eval_args(cfg: FindingsConfig, variant: Mapping[str, Any], export: Path,
       merged, _stage_config("eval"), "eval")
 
 
+def models_run(cfg: FindingsConfig, rows: Sequence[Mapping[str, Any]]) -> str:
+  """The model presets the table's variants trained, since a variant may set its own."""
+  ran = {r["variant"] for r in rows}
+  models = [(v.get("ft") or {}).get("model", cfg.model) for v in cfg.variants if v["name"] in ran]
+  return " / ".join(dict.fromkeys(models)) or cfg.model
+
+
 def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
   """Every stage's arguments for every variant, all checked before anything runs."""
   from train.eval import parse_seeds
@@ -762,7 +769,7 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   scale = (f"{len(eps['seeds'])} seed(s) ({', '.join(map(str, eps['seeds']))}) x {eps['num_envs']} "
            f"episodes per variant, identical episodes for every variant; success pooled over seeds "
            f"with a 95% Wilson CI; mean steps over successes; final train loss = the last "
-           f"`loss` in the finetune run's metrics.jsonl ({cfg.model}, {cfg.ft_preset}, "
+           f"`loss` in the finetune run's metrics.jsonl ({models_run(cfg, rows)}, {cfg.ft_preset}, "
            f"{cfg.ft_steps} steps, batch {cfg.batch_size}).")
   if cfg.only and len(rows) < len(cfg.variants):
     scale += (f" Run with --only {cfg.only}: the preset's other variants are not in this "
