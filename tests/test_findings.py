@@ -239,6 +239,9 @@ def test_shipped_presets_plan(name):
     assert F.models_run(cfg, [{"variant": s["variant"]["name"]} for s in steps]) == \
         "octo_small / octo_base"
     assert F.models_run(cfg, [{"variant": steps[4]["variant"]["name"]}]) == "octo_base"
+    top = dataclasses.replace(cfg, ft={**cfg.ft, "model": "octo_tiny"})  # a top-level ft.model
+    assert F.models_run(top, [{"variant": s["variant"]["name"]} for s in steps]) == \
+        "octo_tiny / octo_base"
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [_value(s["ft_args"], "--proprio") for s in steps] == ["none", "qpos"]

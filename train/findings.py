@@ -329,9 +329,9 @@ def eval_args(cfg: FindingsConfig, variant: Mapping[str, Any], export: Path,
 
 def models_run(cfg: FindingsConfig, rows: Sequence[Mapping[str, Any]]) -> str:
   """The model presets the table's variants trained, since a variant may set its own."""
-  ran = {r["variant"] for r in rows}
-  models = [(v.get("ft") or {}).get("model", cfg.model) for v in cfg.variants if v["name"] in ran]
-  return " / ".join(dict.fromkeys(models)) or cfg.model
+  ran, base = {r["variant"] for r in rows}, cfg.ft.get("model", cfg.model)
+  models = [(v.get("ft") or {}).get("model", base) for v in cfg.variants if v["name"] in ran]
+  return " / ".join(dict.fromkeys(models)) or base
 
 
 def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
