@@ -84,14 +84,17 @@ def test_octo_positional_embeddings_use_the_dot_by_default(monkeypatch):
     return jax.grad(lambda p: model.loss_fn(p, batch, jax.random.PRNGKey(1), train=False)[0])(
         model.params)
 
+  def jitted_grads():  # one compile, not ~45 s of op-by-op dispatch on a CPU; traced afresh
+    return jax.jit(lambda: grads())()
+
   def dot_count():
     return str(jax.make_jaxpr(lambda: grads())()).count("dot_general")
 
-  autodiff_dots, autodiff = dot_count(), grads()
+  autodiff_dots, autodiff = dot_count(), jitted_grads()
   monkeypatch.delenv(param_grads.PARAM_GRADS_ENV)
   assert param_grads.param_grads_impl() == "pos_dot"
   assert dot_count() == autodiff_dots + len(pos_names)  # one dot per embedding
-  ours = grads()
+  ours = jitted_grads()
   chex.assert_trees_all_close(ours, autodiff, atol=1e-5, rtol=1e-4)
   assert all(float(jnp.abs(flatten(ours)[k]).max()) > 0 for k in pos_names)
   monkeypatch.setenv(param_grads.PARAM_GRADS_ENV, "pos_dot")  # named: the same program
