@@ -46,13 +46,13 @@ echo; echo "[gpu_eval_ab] $CKPT, seeds ${SEEDS:-0,1} x ${NUM_ENVS:-256} envs"
 python3 - "$R" "$VAR" <<'EOF'
 import json, re, sys
 from pathlib import Path
+from mjx_octo.evaluation.tables import markdown_table, per_seed_table
 runs, var = Path(sys.argv[1]), sys.argv[2]
-print(f"| {var} | round | seed | loop s | successes | steady-state loop s (seeds after the first) |")
-print("|---|---|---|---|---|---|")
+last = []  # one row a process: the short table, printed last
 for line in (runs / "runs.txt").read_text().splitlines():
   skipped = re.search(r"\] (\S+) round (\d+) skipped", line)
   if skipped:
-    print(f"| {skipped[1]} | {skipped[2]} | — | — | skipped: too little DEADLINE left | — |")
+    last.append([skipped[1], skipped[2], "skipped: too little DEADLINE left", "—"])
     continue
   m = re.search(r"=(\S+) round (\d+) rc=(\d+)", line)
   if not m:
@@ -61,10 +61,11 @@ for line in (runs / "runs.txt").read_text().splitlines():
   summary = runs / f"{way}_{rnd}" / "summary.json"
   seeds = json.loads(summary.read_text()).get("per_seed", []) if summary.exists() else []
   if not seeds:
-    print(f"| {way} | {rnd} | — | — | no summary (rc={rc}) | — |")
+    last.append([way, rnd, f"no summary (rc={rc})", "—"])
     continue
+  print(per_seed_table(f"{var}={way} round {rnd}", seeds), end="\n\n")
   later = [s["wall_s"] for s in seeds[1:]]
-  steady = f"{sum(later) / len(later):.1f}" if later else "—"
-  for s in seeds:
-    print(f"| {way} | {rnd} | {s['seed']} | {s['wall_s']:.1f} | {s['successes']}/{s['episodes']} | {steady} |")
+  last.append([way, rnd, f"{sum(s['successes'] for s in seeds)}/{sum(s['episodes'] for s in seeds)}",
+               f"{sum(later) / len(later):.1f}" if later else "—"])
+print(markdown_table((var, "round", "successes", "steady-state loop s (seeds after the first)"), last))
 EOF

@@ -303,10 +303,16 @@ def val_demos(cfg: FindingsConfig, out: Path) -> dict[str, Any] | None:
   return {"demos": demos, "dir": path, "args": demos_args(cfg, demos, path)}
 
 
+def ft_overrides(cfg: FindingsConfig, variant: Mapping[str, Any]) -> dict[str, Any]:
+  """The finetune fields a variant runs with: its own over the top-level ``ft`` over the
+  experiment's."""
+  return {"model": cfg.model, "num_steps": cfg.ft_steps, "batch_size": cfg.batch_size,
+          "seed": cfg.seed, "num_envs": 0, **cfg.ft, **(variant.get("ft") or {})}
+
+
 def ft_args(cfg: FindingsConfig, variant: Mapping[str, Any], dataset: Path, out: Path,
             val_dataset: Path | None = None) -> list[str]:
-  merged = {"model": cfg.model, "num_steps": cfg.ft_steps, "batch_size": cfg.batch_size,
-            "seed": cfg.seed, "num_envs": 0, **cfg.ft, **variant["ft"]}
+  merged = ft_overrides(cfg, variant)
   if val_dataset is not None:
     merged["val_dataset"] = str(val_dataset)
   return ["--preset", cfg.ft_preset, "--dataset", str(dataset), "--out", str(out)] + to_flags(
@@ -329,9 +335,9 @@ def eval_args(cfg: FindingsConfig, variant: Mapping[str, Any], export: Path,
 
 def models_run(cfg: FindingsConfig, rows: Sequence[Mapping[str, Any]]) -> str:
   """The model presets the table's variants trained, since a variant may set its own."""
-  ran, base = {r["variant"] for r in rows}, cfg.ft.get("model", cfg.model)
-  models = [(v.get("ft") or {}).get("model", base) for v in cfg.variants if v["name"] in ran]
-  return " / ".join(dict.fromkeys(models)) or base
+  ran = {r["variant"] for r in rows}
+  models = [ft_overrides(cfg, v)["model"] for v in cfg.variants if v["name"] in ran]
+  return " / ".join(dict.fromkeys(models)) or ft_overrides(cfg, {})["model"]
 
 
 def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
