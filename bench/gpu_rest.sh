@@ -85,16 +85,17 @@ stage mlp_epilogue 270 bash -c 'rc=0; for o in $1; do echo "[mlp_epilogue] $o"
     --out "$0/bench_mlp_epilogue_$o.json" || { rc=$?; echo "[mlp_epilogue] $o failed (rc=$rc)"; }
   done; exit $rc' "$R" "${MLP_SETS:-default cublas triton_only}"
 # the whole b256 step under XLA flag sets, fresh processes in turn (XLA_AB: sets separated by ';',
-# "none" for XLA's defaults, blanks around a set ignored; XLA_AB_ROUNDS=1 round; ~60 s a row),
+# "none" for XLA's defaults, blanks around a set ignored; XLA_AB_ROUNDS=1 round; ~84 s a process on an H200),
 # each JSON naming its meta.xla_flags and its train row's gemm_calls and cublas_epilogues: whether
 # the model's GEMMs take the epilogues too, and the step with them. On an H100 (2026-12-23) Triton
 # GEMMs off alone and cuBLASLt on alone each left the step within 1%, with no census then; both
 # together gave 309.2 ms against the default's 308.2 in param_grads_ab's run (H100, 2026-12-24,
-# where the "none" set was lost to a blank XLA_FLAGS, since fixed).
-# Alone:  ONLY=xla_flags_ab DEADLINE=180 bash bench/gpu_rest.sh
+# where the "none" set was lost to a blank XLA_FLAGS, since fixed). A set's fresh process took 84 s
+# with its 57.9-s compile on an H200 (2026-12-25), so 75 s a set cut the second: 110 s a set.
+# Alone:  ONLY=xla_flags_ab DEADLINE=260 bash bench/gpu_rest.sh
 XLA_AB=${XLA_AB:-none;--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true}
 IFS=';' read -ra xla_sets <<< "$XLA_AB"
-stage xla_flags_ab $(( 75 * ${#xla_sets[@]} * ${XLA_AB_ROUNDS:-1} )) bash -c \
+stage xla_flags_ab $(( 110 * ${#xla_sets[@]} * ${XLA_AB_ROUNDS:-1} )) bash -c \
   'rc=0; IFS=";" read -ra sets <<< "$2"; for i in $(seq "$1"); do for j in "${!sets[@]}"; do
   read -r f <<< "${sets[$j]}"; [[ -z $f ]] && { echo "[xla_flags_ab] set $j is blank"; rc=2
   continue; }; [[ $f == none ]] && f=""; echo "[xla_flags_ab] set $j round $i: ${f:-none}"
