@@ -85,7 +85,7 @@ stage mlp_epilogue 270 bash -c 'rc=0; for o in $1; do echo "[mlp_epilogue] $o"
     --out "$0/bench_mlp_epilogue_$o.json" || { rc=$?; echo "[mlp_epilogue] $o failed (rc=$rc)"; }
   done; exit $rc' "$R" "${MLP_SETS:-default cublas triton_only}"
 # the whole b256 step under XLA flag sets, fresh processes in turn (XLA_AB: sets separated by ';',
-# "none" for XLA's defaults, blanks around a set ignored; XLA_AB_ROUNDS=1 round; ~84 s a process on an H200),
+# "none" for XLA's defaults, blanks around a set ignored; XLA_AB_ROUNDS=1 round),
 # each JSON naming its meta.xla_flags and its train row's gemm_calls and cublas_epilogues: whether
 # the model's GEMMs take the epilogues too, and the step with them. On an H100 (2026-12-23) Triton
 # GEMMs off alone and cuBLASLt on alone each left the step within 1%, with no census then; both
