@@ -36,7 +36,8 @@ def _shared_compile_cache(tmp_path_factory):
   --compile-cache): a program compiled by one module, such as the MJX env's reset and step or a
   micro model's train step, is read back by a later one instead of compiled again, although
   ``_release_compiled_programs`` drops the in-memory copies. Set again per module, as a test that
-  points JAX at a cache of its own (test_sac_teacher) leaves it there. The dir is new each session."""
+  points JAX at a cache of its own (test_sac_teacher) leaves it there. The dir is new each session;
+  under pytest-xdist each worker has its own basetemp, so its own cache, never written by two."""
   from mjx_octo.compilation import enable_compile_cache
   enable_compile_cache(str(tmp_path_factory.getbasetemp() / "ft_xla"))
   yield
