@@ -10,9 +10,11 @@ import importlib
 import io
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -293,6 +295,44 @@ def test_eval_ab_refuses_a_missing_checkpoint_by_name(tmp_path):
   proc = subprocess.run(["bash", "bench/gpu_eval_ab.sh"], cwd=REPO, capture_output=True, text=True,
                         env={**env, "OUT": str(tmp_path), "CKPT": str(tmp_path / "nope")})
   assert proc.returncode == 2 and f"CKPT={tmp_path / 'nope'} is no checkpoint" in proc.stdout
+
+
+def _carry_list(root: Path) -> subprocess.CompletedProcess:
+  return subprocess.run(["bash", "bench/device_carry.sh", "--list"], cwd=root, capture_output=True,
+                        text=True)
+
+
+def _project_deps() -> list[str]:
+  return tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+
+
+def test_device_carry_takes_the_project_pins_and_names_each_package_once():
+  """The device runs the versions tested here: each wheel the carry builds that pyproject.toml
+  pins is at that pin, the packages the image lacks are all there, and none comes twice."""
+  listed = _carry_list(REPO)
+  assert listed.returncode == 0, listed.stderr
+  norm = lambda name: re.sub(r"[-_.]+", "-", name).lower()
+  carried = [line.split("==") for line in listed.stdout.split()]
+  assert all(len(pin) == 2 and pin[1] for pin in carried), listed.stdout  # every wheel pinned
+  names = [norm(name) for name, _ in carried]
+  assert len(names) == len(set(names)), names
+  assert {"mujoco", "mujoco-mjx", "brax"} <= set(names)
+  pinned = {norm(name): version for name, version in (d.split("==") for d in _project_deps())}
+  for name, version in carried:
+    if norm(name) in pinned:
+      assert version == pinned[norm(name)], (name, version, pinned[norm(name)])
+  assert sum(norm(name) in pinned for name, _ in carried) >= 6
+
+
+def test_device_carry_names_a_pin_pyproject_lacks(tmp_path):
+  (tmp_path / "bench").mkdir()
+  shutil.copy(REPO / "bench" / "device_carry.sh", tmp_path / "bench")
+  deps = [d for d in _project_deps() if not d.startswith("brax")]
+  (tmp_path / "pyproject.toml").write_text(
+      "[project]\ndependencies = [" + ", ".join(f'"{d}"' for d in deps) + "]\n")
+  listed = _carry_list(tmp_path)
+  assert listed.returncode != 0 and "pyproject.toml pins no ['brax']" in listed.stderr, listed
+  assert not (tmp_path / ".whl").exists()  # nothing built
 
 
 class _Parsed(BaseException):
