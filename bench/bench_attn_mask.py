@@ -11,14 +11,19 @@ attention layer's forward and backward, several ways, on the same q, k, v:
   full_mask      the model's way: the rule mask AND a per-example key mask, (B, 1, N, N);
   rule_b1        the rule mask alone as a (1, 1, N, N) mask, not broadcast over the batch;
   no_mask        no mask at all (a ceiling, not Octo's attention);
-  blocks_bias    the model's ``attention_impl="cudnn_blocks"`` (octo/components/
-                 block_attention.py): the sequence with the readouts moved last, split into query
+  blocks_bias    the sequence with the readouts moved last (octo_layout), split into query
                  blocks whose keys are a prefix of the sequence; each big block is its own call on
                  only its keys, with the key mask as its bias; small blocks (the task prefix, the
                  readouts) as masked einsums. The same attention as full_mask;
   blocks_padding the same blocks with no bias: each call's key count as ``key_value_seq_lengths``
                  on the whole k and v (cuDNN's padding mask, so no copies of k and v). Equal to
                  full_mask only where no key is padded, so it is the split's ceiling.
+
+On an H200 (2026-12-25, docs/BENCHMARKS.md) full_mask took 8.62 ms, no_mask 5.55, rule_b1 8.00,
+blocks_bias 11.73 and blocks_padding 8.99: the mask costs cuDNN about a third of the layer, but
+splitting it costs more (the slices of q, k and v, their gradients' pads and adds, the extra
+calls), and the model's step with the split (``attention_impl="cudnn_blocks"`` at commit f436f28,
+since taken out) ran 331.6 ms against 288.9. So the split lives here only.
 
 Each row has the step time (variants in turns over --rounds), its rate counted as dense attention
 (4 * B * H * N^2 * hd per pass, three passes) and its largest difference from full_mask's output
@@ -35,7 +40,7 @@ import dataclasses
 import sys
 from functools import partial
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -48,12 +53,76 @@ import numpy as np  # noqa: E402
 import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from bench_norm_grads import DTYPES, check_dtype_and_timing, comma_choices, time_in_turns  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
-from mjx_octo.octo.components.block_attention import (  # noqa: E402
-    block_attention, masked_einsum_attention, query_blocks)
 from mjx_octo.octo.components.block_transformer import rule_mask  # noqa: E402
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES  # noqa: E402
 
 VARIANTS = ("full_mask", "rule_b1", "no_mask", "blocks_bias", "blocks_padding")
+
+# query rows [start, stop), then keys [0, L) for a call, or None and the rows' rule mask (nested
+# tuples, so that the blocks stay hashable and static under jit) for a masked einsum
+Block = tuple[int, int, Optional[int], Optional[tuple]]
+
+MIN_BLOCK_ROWS = 32
+
+
+def query_blocks(rules: np.ndarray, min_rows: int = MIN_BLOCK_ROWS) -> tuple[Block, ...]:
+  """Runs of query rows with equal mask rows; a run of at least ``min_rows`` rows whose row is a
+  key prefix [0, L) gets L, any other run None and its rows of ``rules``."""
+  rules = np.asarray(rules, bool)
+  n = rules.shape[0]
+  change = np.flatnonzero(np.any(rules[1:] != rules[:-1], axis=1)) + 1
+  starts = [0, *change.tolist()]
+  stops = [*change.tolist(), n]
+  blocks = []
+  for start, stop in zip(starts, stops):
+    row = rules[start]
+    count = int(row.sum())
+    is_prefix = count > 0 and bool(row[:count].all())
+    if is_prefix and stop - start >= min_rows:
+      blocks.append((start, stop, count, None))
+    else:
+      blocks.append((start, stop, None, tuple(map(tuple, rules[start:stop].tolist()))))
+  return tuple(blocks)
+
+
+def masked_einsum_attention(q: jax.Array, k: jax.Array, v: jax.Array,
+                            mask: Optional[jax.Array]) -> jax.Array:
+  """(B, T, H, hd) attention with fp32 logits, masked logits at the float32 minimum (as flax)."""
+  q = q / jnp.sqrt(q.shape[-1]).astype(q.dtype)
+  logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
+  if mask is not None:
+    logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+  weights = jax.nn.softmax(logits, axis=-1)
+  return jnp.einsum("...hqk,...khd->...qhd", weights.astype(v.dtype), v)
+
+
+def block_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: Optional[jax.Array],
+                    blocks: Sequence[Block], implementation: str) -> jax.Array:
+  """Self-attention under the rule mask that ``blocks`` came from AND ``key_mask`` (B, N).
+
+  ``implementation`` is jax.nn.dot_product_attention's for the prefix blocks. cuDNN takes a
+  bias in training only at even lengths, so an odd block falls back to XLA's attention.
+  """
+  b, n = q.shape[:2]
+  if not blocks or blocks[0][0] != 0 or blocks[-1][1] != n:
+    raise ValueError(f"block attention: blocks {[blk[:3] for blk in blocks]} do not cover "
+                     f"{n} tokens")
+  keys = jnp.ones((b, n), bool) if key_mask is None else jnp.asarray(key_mask, bool)
+  outs = []
+  for start, stop, length, rows in blocks:
+    qb = q[:, start:stop]
+    if length is None:
+      rule_rows = jnp.asarray(np.asarray(rows, bool))
+      mask = jnp.logical_and(rule_rows[None, None], keys[:, None, None, :])
+      outs.append(masked_einsum_attention(qb, k, v, mask))
+      continue
+    impl = implementation
+    if impl == "cudnn" and ((stop - start) % 2 or length % 2):
+      impl = "xla"
+    mask = jnp.broadcast_to(keys[:, None, None, :length], (b, 1, stop - start, length))
+    outs.append(jax.nn.dot_product_attention(qb, k[:, :length], v[:, :length], mask=mask,
+                                             implementation=impl))
+  return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)
 
 
 @dataclasses.dataclass
@@ -119,7 +188,7 @@ def attention(variant: str, q, k, v, rules: np.ndarray, keys: jax.Array, impl: s
                                         implementation=impl)
   if variant == "no_mask":
     return jax.nn.dot_product_attention(q, k, v, implementation=impl)
-  if variant == "blocks_bias":  # the model's attention_impl="cudnn_blocks"
+  if variant == "blocks_bias":
     return block_attention(q, k, v, keys, blocks, impl)
   outs = []
   for start, stop, length, _ in blocks:

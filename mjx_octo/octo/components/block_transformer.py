@@ -19,8 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_octo.octo.components.base import TokenGroup
-from mjx_octo.octo.components.block_attention import readouts_last
-from mjx_octo.octo.components.transformer import BLOCK_IMPLS, Transformer
+from mjx_octo.octo.components.transformer import Transformer
 
 
 class AttentionRule(str, enum.Enum):
@@ -112,13 +111,6 @@ def groups_layout(prefix_groups: Sequence[PrefixGroup],
   return pre, ts
 
 
-def token_names(prefix: Sequence[tuple[str, int, Any]], timestep: Sequence[tuple[str, int, Any]],
-                horizon: int) -> list[str]:
-  """Each token's group name, in the assembled sequence's order."""
-  names = [name for name, n, _ in prefix for _ in range(n)]
-  return names + [name for _ in range(horizon) for name, n, _ in timestep for _ in range(n)]
-
-
 def key_mask(prefix_groups: Sequence[PrefixGroup],
              timestep_groups: Sequence[TimestepGroup]) -> jax.Array:
   """(B, N) validity of every token as a key: prefix masks, then timestep masks time-major."""
@@ -185,18 +177,9 @@ class BlockTransformer(nn.Module):
     self.sow("intermediates", "attention_mask",
              jnp.logical_and(jnp.asarray(rules)[None, None], keys[:, None, None, :]))
 
-    order = None
-    if self.attention_impl in BLOCK_IMPLS:  # readouts last: every big query run sees a key prefix
-      order = readouts_last(token_names(pre, ts, horizon))
-      if np.array_equal(order, np.arange(order.size)):
-        order = None
-    if order is not None:
-      tokens, keys, rules = tokens[:, order], keys[:, order], rules[np.ix_(order, order)]
     kwargs = dict(self.transformer_kwargs)
     out = Transformer(**kwargs, dtype=self.dtype, attention_impl=self.attention_impl,
                       remat=self.remat)(tokens, rules, keys, train=train)
-    if order is not None:
-      out = out[:, np.argsort(order)]
     return self.split(out, prefix_groups, timestep_groups)
 
   @staticmethod

@@ -17,14 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_octo.octo.components.block_attention import block_attention, query_blocks
-
 Dtype = Any
 
-# "*_blocks": the mask split into blocks (block_attention.py), each prefix block one call of
-# jax.nn.dot_product_attention with that implementation; BlockTransformer moves the readouts last
-ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "cudnn_blocks", "xla_blocks")
-BLOCK_IMPLS = {"cudnn_blocks": "cudnn", "xla_blocks": "xla"}
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
 
 
 def _combine_mask(rule_mask: Optional[jax.Array], key_mask: Optional[jax.Array],
@@ -50,8 +45,7 @@ class MultiHeadDotProductAttention(nn.Module):
 
   @nn.compact
   def __call__(self, inputs_q: jax.Array, inputs_kv: jax.Array, mask: Optional[jax.Array] = None,
-               *, deterministic: bool = True, key_mask: Optional[jax.Array] = None,
-               blocks: Optional[tuple] = None) -> jax.Array:
+               *, deterministic: bool = True) -> jax.Array:
     d = inputs_q.shape[-1]
     if d % self.num_heads:
       raise ValueError(f"attention: width {d} is not divisible by num_heads {self.num_heads}")
@@ -63,12 +57,7 @@ class MultiHeadDotProductAttention(nn.Module):
     k = dense("key")(inputs_kv)
     v = dense("value")(inputs_kv)
     use_dropout = self.dropout_rate > 0.0 and not deterministic
-    if self.attention_impl in BLOCK_IMPLS and not use_dropout:
-      if blocks is None:
-        raise ValueError(f"attention_impl {self.attention_impl!r} needs the static rule mask's "
-                         "blocks (self-attention inside a Transformer with a rule mask)")
-      out = block_attention(q, k, v, key_mask, blocks, BLOCK_IMPLS[self.attention_impl])
-    elif self.attention_impl == "einsum" or use_dropout:
+    if self.attention_impl == "einsum" or use_dropout:
       q = q / jnp.sqrt(head_dim).astype(q.dtype)
       logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
       if mask is not None:
@@ -120,7 +109,6 @@ class Encoder1DBlock(nn.Module):
   dropout_rate: float = 0.1
   attention_dropout_rate: float = 0.1
   attention_impl: str = "einsum"
-  blocks: Optional[tuple] = None  # the "*_blocks" impls: block_attention.query_blocks' split
 
   @nn.compact
   def __call__(self, inputs: jax.Array, rule_mask: Optional[jax.Array],
@@ -131,8 +119,7 @@ class Encoder1DBlock(nn.Module):
     x = nn.LayerNorm(dtype=self.dtype)(inputs)
     x = MultiHeadDotProductAttention(
         num_heads=self.num_heads, dtype=self.dtype, dropout_rate=self.attention_dropout_rate,
-        attention_impl=self.attention_impl)(
-            x, x, mask, deterministic=deterministic, key_mask=key_mask, blocks=self.blocks)
+        attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic)
     x = nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
     x = x + inputs
     y = nn.LayerNorm(dtype=self.dtype)(x)
@@ -166,16 +153,11 @@ class Transformer(nn.Module):
     block_cls = nn.remat(Encoder1DBlock, static_argnums=(4,)) if self.remat else Encoder1DBlock
     x = x.astype(self.dtype)
     rule = None if rule_mask is None else jnp.asarray(rule_mask)
-    blocks = None
-    if self.attention_impl in BLOCK_IMPLS:
-      if rule_mask is None:
-        raise ValueError(f"attention_impl {self.attention_impl!r} needs a static rule mask")
-      blocks = query_blocks(np.asarray(rule_mask, bool))
     for i in range(self.num_layers):
       x = block_cls(mlp_dim=self.mlp_dim, num_heads=self.num_attention_heads, dtype=self.dtype,
                     dropout_rate=self.dropout_rate,
                     attention_dropout_rate=self.attention_dropout_rate,
-                    attention_impl=self.attention_impl, blocks=blocks,
+                    attention_impl=self.attention_impl,
                     name=f"encoderblock_{i}")(x, rule, key_mask, not train)
     return nn.LayerNorm(name="encoder_norm", dtype=self.dtype)(x)
 
