@@ -17,13 +17,19 @@ attention layer's forward and backward, several ways, on the same q, k, v:
                  readouts) as masked einsums. The same attention as full_mask;
   blocks_padding the same blocks with no bias: each call's key count as ``key_value_seq_lengths``
                  on the whole k and v (cuDNN's padding mask, so no copies of k and v). Equal to
-                 full_mask only where no key is padded, so it is the split's ceiling.
+                 full_mask only where no key is padded, so it is the split's ceiling;
+  mask_features  the model's ``attention_impl="cudnn_features"`` (octo/components/
+                 mask_features.py): the rule mask and the key mask as a few extra query/key
+                 features of 0, 1 and -LARGE, the heads padded to a multiple of 8, and cuDNN's
+                 unmasked kernel. The same attention as full_mask;
+  no_mask_padded no mask at mask_features' padded head width (its ceiling).
 
 On an H200 (2026-12-25, docs/BENCHMARKS.md) full_mask took 8.62 ms, no_mask 5.55, rule_b1 8.00,
 blocks_bias 11.73 and blocks_padding 8.99: the mask costs cuDNN about a third of the layer, but
 splitting it costs more (the slices of q, k and v, their gradients' pads and adds, the extra
 calls), and the model's step with the split (``attention_impl="cudnn_blocks"`` at commit f436f28,
-since taken out) ran 331.6 ms against 288.9. So the split lives here only.
+since taken out) ran 331.6 ms against 288.9. So the split lives here only. ``mask_features`` and
+``no_mask_padded`` came after that run; on a GPU they are owed.
 
 Each row has the step time (variants in turns over --rounds), its rate counted as dense attention
 (4 * B * H * N^2 * hd per pass, three passes) and its largest difference from full_mask's output
@@ -54,9 +60,12 @@ import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from bench_norm_grads import DTYPES, check_dtype_and_timing, comma_choices, time_in_turns  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
 from mjx_octo.octo.components.block_transformer import rule_mask  # noqa: E402
+from mjx_octo.octo.components.mask_features import (  # noqa: E402
+    feature_attention, mask_rectangles)
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES  # noqa: E402
 
-VARIANTS = ("full_mask", "rule_b1", "no_mask", "blocks_bias", "blocks_padding")
+VARIANTS = ("full_mask", "rule_b1", "no_mask", "blocks_bias", "blocks_padding", "mask_features",
+            "no_mask_padded")
 
 # query rows [start, stop), then keys [0, L) for a call, or None and the rows' rule mask (nested
 # tuples, so that the blocks stay hashable and static under jit) for a masked einsum
@@ -188,6 +197,15 @@ def attention(variant: str, q, k, v, rules: np.ndarray, keys: jax.Array, impl: s
                                         implementation=impl)
   if variant == "no_mask":
     return jax.nn.dot_product_attention(q, k, v, implementation=impl)
+  if variant in ("mask_features", "no_mask_padded"):
+    qf, kf = (jnp.asarray(f) for f in mask_rectangles(rules))
+    if variant == "mask_features":
+      return feature_attention(q, k, v, qf, kf, keys, impl)
+    hd = q.shape[-1]
+    pad = -(-(hd + qf.shape[1] + 1) // 8) * 8 - hd
+    wide = [jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, pad))) for x in (q, k, v)]
+    return jax.nn.dot_product_attention(*wide, scale=1.0 / np.sqrt(hd),
+                                        implementation=impl)[..., :hd]
   if variant == "blocks_bias":
     return block_attention(q, k, v, keys, blocks, impl)
   outs = []
@@ -248,10 +266,11 @@ def run(cfg: BenchAttnMaskConfig) -> dict:
     ref = reference["none" if variant == "blocks_padding" else "padded"]
     diff = max_rel(outputs(*progs[variant]), ref)
     rows[variant] = {"variant": variant, "max_rel_diff_vs_full_mask": diff,
-                     "exact_attention": variant in ("full_mask", "blocks_bias", "blocks_padding")}
+                     "exact_attention": variant in ("full_mask", "blocks_bias", "blocks_padding",
+                                                    "mask_features")}
   timings = time_in_turns({v: partial(p, qkv, probe, k) for v, (p, k) in progs.items()},
                           cfg.steps, cfg.rounds)
-  dense_flops = 3 * 4.0 * cfg.batch * cfg.heads * n * n * cfg.head_dim
+  dense_flops = 3 * 4.0 * cfg.batch * cfg.heads * n * n * cfg.head_dim  # at the unpadded width
   for r in rows.values():
     r.update(timings[r["variant"]])
     r["dense_tflops_per_s"] = dense_flops / (r["ms_per_step"] * 1e-3) / 1e12
@@ -261,7 +280,9 @@ def run(cfg: BenchAttnMaskConfig) -> dict:
           f"vs full_mask {r['max_rel_diff_vs_full_mask']:.1e}", flush=True)
   dev = jax.devices()[0]
   allowed = float(rules.mean())
-  result = {"config": dataclasses.asdict(cfg), "device": dev.device_kind,
+  features = mask_rectangles(rules)[0].shape[1] + 1  # and one for the key mask
+  result = {"mask_features": features,
+            "padded_head_dim": -(-(cfg.head_dim + features) // 8) * 8, "config": dataclasses.asdict(cfg), "device": dev.device_kind,
             "platform": dev.platform, "jax_version": jax.__version__, "tokens": n,
             "rule_mask_true_fraction": allowed,
             "blocks": [{"rows": [a, b], "keys": length, "group": groups[a]}

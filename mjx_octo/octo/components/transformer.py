@@ -17,9 +17,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_octo.octo.components.mask_features import feature_attention, mask_rectangles
+
 Dtype = Any
 
-ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
+# "*_features": the mask as extra query/key features (mask_features.py) and the unmasked kernel
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "cudnn_features", "xla_features")
+FEATURE_IMPLS = {"cudnn_features": "cudnn", "xla_features": "xla"}
 
 
 def _combine_mask(rule_mask: Optional[jax.Array], key_mask: Optional[jax.Array],
@@ -45,7 +49,8 @@ class MultiHeadDotProductAttention(nn.Module):
 
   @nn.compact
   def __call__(self, inputs_q: jax.Array, inputs_kv: jax.Array, mask: Optional[jax.Array] = None,
-               *, deterministic: bool = True) -> jax.Array:
+               *, deterministic: bool = True, mask_feats: Optional[tuple] = None,
+               key_mask: Optional[jax.Array] = None) -> jax.Array:
     d = inputs_q.shape[-1]
     if d % self.num_heads:
       raise ValueError(f"attention: width {d} is not divisible by num_heads {self.num_heads}")
@@ -57,7 +62,12 @@ class MultiHeadDotProductAttention(nn.Module):
     k = dense("key")(inputs_kv)
     v = dense("value")(inputs_kv)
     use_dropout = self.dropout_rate > 0.0 and not deterministic
-    if self.attention_impl == "einsum" or use_dropout:
+    if self.attention_impl in FEATURE_IMPLS and not use_dropout:
+      if mask_feats is None:
+        raise ValueError(f"attention_impl {self.attention_impl!r} needs the rule mask's features "
+                         "(self-attention inside a Transformer with a rule mask)")
+      out = feature_attention(q, k, v, *mask_feats, key_mask, FEATURE_IMPLS[self.attention_impl])
+    elif self.attention_impl == "einsum" or use_dropout:
       q = q / jnp.sqrt(head_dim).astype(q.dtype)
       logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
       if mask is not None:
@@ -112,14 +122,16 @@ class Encoder1DBlock(nn.Module):
 
   @nn.compact
   def __call__(self, inputs: jax.Array, rule_mask: Optional[jax.Array],
-               key_mask: Optional[jax.Array], deterministic: bool) -> jax.Array:
+               key_mask: Optional[jax.Array], deterministic: bool,
+               mask_feats: Optional[tuple] = None) -> jax.Array:
     if inputs.ndim != 3:
       raise ValueError(f"encoder block expects (batch, seq, width), got {inputs.shape}")
     mask = _combine_mask(rule_mask, key_mask, inputs.shape[:1])
     x = nn.LayerNorm(dtype=self.dtype)(inputs)
     x = MultiHeadDotProductAttention(
         num_heads=self.num_heads, dtype=self.dtype, dropout_rate=self.attention_dropout_rate,
-        attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic)
+        attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic,
+                                            mask_feats=mask_feats, key_mask=key_mask)
     x = nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
     x = x + inputs
     y = nn.LayerNorm(dtype=self.dtype)(x)
@@ -153,12 +165,17 @@ class Transformer(nn.Module):
     block_cls = nn.remat(Encoder1DBlock, static_argnums=(4,)) if self.remat else Encoder1DBlock
     x = x.astype(self.dtype)
     rule = None if rule_mask is None else jnp.asarray(rule_mask)
+    feats = None
+    if self.attention_impl in FEATURE_IMPLS:
+      if rule_mask is None:
+        raise ValueError(f"attention_impl {self.attention_impl!r} needs a static rule mask")
+      feats = tuple(jnp.asarray(f) for f in mask_rectangles(np.asarray(rule_mask, bool)))
     for i in range(self.num_layers):
       x = block_cls(mlp_dim=self.mlp_dim, num_heads=self.num_attention_heads, dtype=self.dtype,
                     dropout_rate=self.dropout_rate,
                     attention_dropout_rate=self.attention_dropout_rate,
                     attention_impl=self.attention_impl,
-                    name=f"encoderblock_{i}")(x, rule, key_mask, not train)
+                    name=f"encoderblock_{i}")(x, rule, key_mask, not train, feats)
     return nn.LayerNorm(name="encoder_norm", dtype=self.dtype)(x)
 
 

@@ -1,0 +1,98 @@
+"""The attention mask as extra query/key features (attention_impl "*_features") is the same
+attention as the masked one: its rectangles cover exactly the forbidden pairs, and a tiny Octo's
+loss and gradients match the einsum path's, padded timesteps and a dropped camera included."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from bench_scripts import load_bench
+
+from mjx_octo.octo.components.block_transformer import rule_mask
+from mjx_octo.octo.components.mask_features import (MAX_FEATURES, feature_attention,
+                                                    mask_rectangles)
+from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES
+
+
+def octo_rules(window: int) -> np.ndarray:
+  prefix = [("task_language", 3, TASK_RULES)]
+  steps = [("obs_primary", 4, OBS_RULES), ("obs_wrist", 2, OBS_RULES),
+           ("obs_task_language", 3, OBS_RULES),
+           ("readout_action", 1, {**OBS_RULES, "readout_action": "CAUSAL"})]
+  return rule_mask(prefix, steps, window)
+
+
+@pytest.mark.parametrize("rules", [octo_rules(2), octo_rules(3),
+                                   np.random.default_rng(0).random((12, 12)) < 0.6,
+                                   np.ones((5, 5), bool)])
+def test_rectangles_cover_exactly_the_forbidden_pairs(rules):
+  queries, keys = mask_rectangles(rules)
+  assert set(np.unique(queries)) <= {0.0, 1.0} and set(np.unique(keys)) <= {0.0, 1.0}
+  covered = queries @ keys.T
+  np.testing.assert_array_equal(covered > 0, ~rules)
+  assert queries.sum(axis=1).max(initial=0) <= 1  # each query row in one rectangle at most
+
+
+def test_octo_mask_needs_few_features():
+  assert mask_rectangles(octo_rules(2))[0].shape[1] == 4  # prefix, two steps, the first readout
+
+
+def test_too_many_distinct_rows_is_an_error_naming_the_limit():
+  rules = np.tril(np.ones((MAX_FEATURES + 3,) * 2, bool))  # every causal row differs
+  with pytest.raises(ValueError, match=f"at most {MAX_FEATURES}"):
+    mask_rectangles(rules)
+
+
+def _masked_einsum(q, k, v, mask):
+  logits = jnp.einsum("bqhd,bkhd->bhqk", q / np.sqrt(q.shape[-1]), k)
+  logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+  return jnp.einsum("bhqk,bkhd->bqhd", jax.nn.softmax(logits, axis=-1), v)
+
+
+def test_feature_attention_equals_the_masked_attention_with_its_gradients():
+  rules = octo_rules(2)
+  n = rules.shape[0]
+  rng = np.random.default_rng(1)
+  keys = np.ones((3, n), bool)
+  keys[0, 3:9] = False  # the first step's cameras padded out, as at an episode's start
+  keys[2, rng.choice(np.arange(3, n), 5, replace=False)] = False
+  qkv = [jnp.asarray(rng.standard_normal((3, n, 2, 8)), jnp.float32) for _ in range(3)]
+  probe = jnp.asarray(rng.standard_normal((3, n, 2, 8)), jnp.float32)
+  mask = jnp.logical_and(jnp.asarray(rules)[None, None], jnp.asarray(keys)[:, None, None, :])
+  qf, kf = (jnp.asarray(f) for f in mask_rectangles(rules))
+
+  def loss(fn, qkv):
+    return jnp.sum(fn(*qkv) * probe)
+
+  ours = jax.value_and_grad(lambda t: loss(
+      lambda q, k, v: feature_attention(q, k, v, qf, kf, jnp.asarray(keys), "xla"), t))(qkv)
+  ref = jax.value_and_grad(lambda t: loss(lambda q, k, v: _masked_einsum(q, k, v, mask), t))(qkv)
+  np.testing.assert_allclose(ours[0], ref[0], rtol=1e-5)
+  for a, b in zip(ours[1], ref[1]):
+    assert float(jnp.abs(b).max()) > 1e-3
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_tiny_octo_under_features_matches_the_einsum_path():
+  bo = load_bench("bench_octo")
+  ctx = bo.setup_preset("octo_cpu", 0, num_layers=1)
+  inp = ctx.host_inputs(3)
+  obs, task = inp["observation"], inp["task"]
+  obs["timestep_pad_mask"][0, 0] = False
+  obs["pad_mask_dict"]["image_wrist"][1, 1] = False
+  results = {}
+  for impl in ("einsum", "xla_features"):
+    model = ctx.variant_model("fp32", impl, False)
+
+    def loss(params, model=model):
+      return model.module.apply({"params": params}, obs, task, obs["timestep_pad_mask"],
+                                inp["action"], inp["action_pad_mask"], train=True,
+                                method="loss", rngs={"dropout": jax.random.PRNGKey(0)})[0]
+
+    results[impl] = jax.jit(jax.value_and_grad(loss))(model.params)
+  (l_ref, g_ref), (l_ours, g_ours) = results["einsum"], results["xla_features"]
+  np.testing.assert_allclose(l_ours, l_ref, rtol=1e-5)
+  for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref)):
+    np.testing.assert_allclose(a, b, rtol=1e-3, atol=2e-5)
