@@ -58,9 +58,9 @@ def test_block_split_equals_the_full_mask(tmp_path):
   result = bench.main(SMALL + ["--rounds", "2", "--out", str(out)])
   rows = {r["variant"]: r for r in result["rows"]}
   assert set(rows) == set(bench.VARIANTS)
-  for name in ("blocks_bias", "blocks_padding"):  # exact: the same attention, split by blocks
+  for name in ("blocks_bias", "blocks_padding", "mask_features"):  # exact: the same attention
     assert rows[name]["max_rel_diff_vs_full_mask"] < 1e-5, rows[name]
-  for name in ("no_mask", "rule_b1"):  # not Octo's attention: the check can tell them apart
+  for name in ("no_mask", "rule_b1", "no_mask_padded"):  # not Octo's attention: told apart
     assert rows[name]["max_rel_diff_vs_full_mask"] > 1e-2, rows[name]
   assert all(len(r["times_s"]) == 2 for r in rows.values())
   saved = json.loads(out.read_text())

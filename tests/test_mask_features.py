@@ -39,6 +39,14 @@ def test_octo_mask_needs_few_features():
   assert mask_rectangles(octo_rules(2))[0].shape[1] == 4  # prefix, two steps, the first readout
 
 
+def test_a_head_too_wide_for_cudnn_is_an_error_naming_the_impl():
+  rules = np.tril(np.ones((30, 30), bool))  # 29 forbidding rows: 64 + 29 + 1 pads to 96, fits
+  qf, kf = (jnp.asarray(f) for f in mask_rectangles(rules))
+  q = jnp.zeros((1, 30, 1, 120))  # 120 + 30 pads to 152
+  with pytest.raises(ValueError, match="cudnn_features.*above cuDNN's 128"):
+    feature_attention(q, q, q, qf, kf, jnp.ones((1, 30), bool), "cudnn")
+
+
 def test_too_many_distinct_rows_is_an_error_naming_the_limit():
   rules = np.tril(np.ones((MAX_FEATURES + 3,) * 2, bool))  # every causal row differs
   with pytest.raises(ValueError, match=f"at most {MAX_FEATURES}"):
@@ -57,6 +65,7 @@ def test_feature_attention_equals_the_masked_attention_with_its_gradients():
   rng = np.random.default_rng(1)
   keys = np.ones((3, n), bool)
   keys[0, 3:9] = False  # the first step's cameras padded out, as at an episode's start
+  keys[1, :3] = False  # no instruction: the task prefix's rows have no key left
   keys[2, rng.choice(np.arange(3, n), 5, replace=False)] = False
   qkv = [jnp.asarray(rng.standard_normal((3, n, 2, 8)), jnp.float32) for _ in range(3)]
   probe = jnp.asarray(rng.standard_normal((3, n, 2, 8)), jnp.float32)
@@ -70,6 +79,10 @@ def test_feature_attention_equals_the_masked_attention_with_its_gradients():
       lambda q, k, v: feature_attention(q, k, v, qf, kf, jnp.asarray(keys), "xla"), t))(qkv)
   ref = jax.value_and_grad(lambda t: loss(lambda q, k, v: _masked_einsum(q, k, v, mask), t))(qkv)
   np.testing.assert_allclose(ours[0], ref[0], rtol=1e-5)
+  out = feature_attention(*qkv, qf, kf, jnp.asarray(keys), "xla")
+  np.testing.assert_allclose(out, _masked_einsum(*qkv, mask), rtol=1e-5, atol=1e-6)  # every row
+  np.testing.assert_allclose(out[1, :3], jnp.broadcast_to(qkv[2][1].mean(0), (3, 2, 8)),
+                             rtol=1e-5, atol=1e-6)  # the keyless rows: v's mean, as flax gives
   for a, b in zip(ours[1], ref[1]):
     assert float(jnp.abs(b).max()) > 1e-3
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
@@ -82,6 +95,8 @@ def test_tiny_octo_under_features_matches_the_einsum_path():
   obs, task = inp["observation"], inp["task"]
   obs["timestep_pad_mask"][0, 0] = False
   obs["pad_mask_dict"]["image_wrist"][1, 1] = False
+  for k in task["pad_mask_dict"]:  # example 2 has no task at all: its prefix rows have no key
+    task["pad_mask_dict"][k][2] = False
   results = {}
   for impl in ("einsum", "xla_features"):
     model = ctx.variant_model("fp32", impl, False)

@@ -6,9 +6,14 @@ additive bias of 0 or -inf, and a bias that is a sum of a few outer products is 
 head dimensions: for every set of query rows with the same forbidden keys, one feature that is 1
 on those queries and -LARGE on those keys, and one more for each example's padded keys (1 on
 every query, -LARGE on its padded keys). Allowed pairs get exactly 0 from the features and
-forbidden ones at most -LARGE * scale, which softmax turns into exactly 0 in fp32, so the
-attention equals the masked one. q, k and v are padded to a head width that is a multiple of 8
+forbidden ones -LARGE * scale (-2048 at head width 64) or twice that, which softmax turns into
+exactly 0 in fp32 unless a row's own logits spread by ~2000, far beyond a LayerNorm'd
+transformer's, so the attention equals the masked one. q, k and v are padded to a head width that is a multiple of 8
 (zeros in v); the output and the gradients drop the padding.
+
+A query row whose every key is masked (the task prefix when an example has no instruction) gets
+uniform weights over all keys under the masked call (every logit at the float32 minimum); here
+such rows are found from the features and the key mask and given the mean of v, as there.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import numpy as np
 
 LARGE = 16384.0  # exact in bf16; times 1/sqrt(64) it is -2048 in the logits, exp() of which is 0
 MAX_FEATURES = 32
+CUDNN_MAX_HEAD_DIM = 128
 
 
 def mask_rectangles(rules: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -61,6 +67,10 @@ def feature_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_feats: jax
   extra = qf.shape[-1]
   width = -(-(hd + extra) // multiple) * multiple
   fill = width - hd - extra
+  if implementation == "cudnn" and width > CUDNN_MAX_HEAD_DIM:
+    raise ValueError(f"attention_impl cudnn_features: head width {hd} + {extra} mask features "
+                     f"pads to {width}, above cuDNN's {CUDNN_MAX_HEAD_DIM}; use attention_impl "
+                     "cudnn")
 
   def widen(x, feats):
     feats = jnp.broadcast_to(feats[:, :, None, :], (b, n, h, extra)).astype(x.dtype)
@@ -72,4 +82,9 @@ def feature_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_feats: jax
   zeros = jnp.zeros((b, n, extra), jnp.float32)
   out = jax.nn.dot_product_attention(widen(q, qf), widen(k, kf), widen(v, zeros),
                                      scale=1.0 / np.sqrt(hd), implementation=implementation)
-  return out[..., :hd]
+  out = out[..., :hd]
+  if key_mask is None:  # every row keeps at least the keys its rule allows (none is all-False)
+    return out
+  allowed = 1.0 - (jnp.asarray(query_feats) @ jnp.asarray(key_feats).T > 0)  # the rule mask
+  has_key = (allowed @ jnp.asarray(key_mask, jnp.float32).T).T > 0  # (B, N)
+  return jnp.where(has_key[:, :, None, None], out, jnp.mean(v, axis=1, keepdims=True))

@@ -63,7 +63,7 @@ class MultiHeadDotProductAttention(nn.Module):
     v = dense("value")(inputs_kv)
     use_dropout = self.dropout_rate > 0.0 and not deterministic
     if self.attention_impl in FEATURE_IMPLS and not use_dropout:
-      if mask_feats is None:
+      if mask_feats is None or inputs_q is not inputs_kv:
         raise ValueError(f"attention_impl {self.attention_impl!r} needs the rule mask's features "
                          "(self-attention inside a Transformer with a rule mask)")
       out = feature_attention(q, k, v, *mask_feats, key_mask, FEATURE_IMPLS[self.attention_impl])
