@@ -146,7 +146,7 @@ stage_env_ab sample_gemm_ab MJX_OCTO_SAMPLE_GEMM "${SG_WAYS:-default cublaslt}" 
 # On an H200 (2026-12-25) no mask was 1.55x faster and both splits slower than the whole mask;
 # since then it also times the mask as extra query/key features (mask_features), which lets
 # cuDNN run its unmasked kernel, then the b256 step with those features against the shipped one.
-# Alone:  ONLY=attn_mask,features_ab DEADLINE=400 bash bench/gpu_rest.sh
+# Alone:  ONLY=attn_mask,features_ab DEADLINE=450 bash bench/gpu_rest.sh
 stage attn_mask 180 python3 bench/bench_attn_mask.py --out "$R/bench_attn_mask.json"
 stage features_ab 240 python3 bench/bench_octo.py --presets octo_base \
   --rows train:256:bf16:cudnn,train:256:bf16:cudnn_features --out "$R/bench_octo_features.json"
