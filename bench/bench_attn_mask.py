@@ -282,7 +282,8 @@ def run(cfg: BenchAttnMaskConfig) -> dict:
   allowed = float(rules.mean())
   features = mask_rectangles(rules)[0].shape[1] + 1  # and one for the key mask
   result = {"mask_features": features,
-            "padded_head_dim": -(-(cfg.head_dim + features) // 8) * 8, "config": dataclasses.asdict(cfg), "device": dev.device_kind,
+            "padded_head_dim": -(-(cfg.head_dim + features) // 8) * 8,
+            "config": dataclasses.asdict(cfg), "device": dev.device_kind,
             "platform": dev.platform, "jax_version": jax.__version__, "tokens": n,
             "rule_mask_true_fraction": allowed,
             "blocks": [{"rows": [a, b], "keys": length, "group": groups[a]}

@@ -48,7 +48,7 @@ def test_key_mask_pads_the_first_steps_cameras_only():
   padded = ~keys.all(axis=1)
   assert 0 < padded.sum() < 64
   cams_t0 = np.zeros(keys.shape[1], bool)
-  cams_t0[np.searchsorted(order, np.arange(4, 12))] = True  # original tokens 4..11: step 0's cameras
+  cams_t0[np.argsort(order)[4:12]] = True  # where tokens 4..11, step 0's cameras, went
   assert not keys[padded][:, cams_t0].any() and keys[padded][:, ~cams_t0].all()
   assert all(groups[i].startswith("obs_cam") for i in np.flatnonzero(cams_t0))
 

@@ -8,8 +8,8 @@ on those queries and -LARGE on those keys, and one more for each example's padde
 every query, -LARGE on its padded keys). Allowed pairs get exactly 0 from the features and
 forbidden ones -LARGE * scale (-2048 at head width 64) or twice that, which softmax turns into
 exactly 0 in fp32 unless a row's own logits spread by ~2000, far beyond a LayerNorm'd
-transformer's, so the attention equals the masked one. q, k and v are padded to a head width that is a multiple of 8
-(zeros in v); the output and the gradients drop the padding.
+transformer's, so the attention equals the masked one. q, k and v are padded to a head width
+that is a multiple of 8 (zeros in v); the output and the gradients drop the padding.
 
 A query row whose every key is masked (the task prefix when an example has no instruction) gets
 uniform weights over all keys under the masked call (every logit at the float32 minimum); here
@@ -83,8 +83,7 @@ def feature_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_feats: jax
   out = jax.nn.dot_product_attention(widen(q, qf), widen(k, kf), widen(v, zeros),
                                      scale=1.0 / np.sqrt(hd), implementation=implementation)
   out = out[..., :hd]
-  if key_mask is None:  # every row keeps at least the keys its rule allows (none is all-False)
-    return out
+  valid = jnp.ones((b, n)) if key_mask is None else jnp.asarray(key_mask, jnp.float32)
   allowed = 1.0 - (jnp.asarray(query_feats) @ jnp.asarray(key_feats).T > 0)  # the rule mask
-  has_key = (allowed @ jnp.asarray(key_mask, jnp.float32).T).T > 0  # (B, N)
+  has_key = (allowed @ valid.T).T > 0  # (B, N)
   return jnp.where(has_key[:, :, None, None], out, jnp.mean(v, axis=1, keepdims=True))
