@@ -1,6 +1,7 @@
 """The attention mask as extra query/key features (attention_impl "*_features") is the same
-attention as the masked one: its rectangles cover exactly the forbidden pairs, and a tiny Octo's
-loss and gradients match the einsum path's, padded timesteps and a dropped camera included."""
+attention as the masked one: its rectangles cover exactly the forbidden pairs, and Octo's token
+groups through a BlockTransformer give the einsum path's outputs, loss and gradients, padded
+timesteps, a dropped camera and a missing task included."""
 
 from __future__ import annotations
 
@@ -8,8 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from bench_scripts import load_bench
-
+from mjx_octo.octo.components import block_transformer as bt
 from mjx_octo.octo.components.block_transformer import rule_mask
 from mjx_octo.octo.components.mask_features import (MAX_FEATURES, feature_attention,
                                                     mask_rectangles)
@@ -75,9 +75,10 @@ def test_feature_attention_equals_the_masked_attention_with_its_gradients():
   def loss(fn, qkv):
     return jnp.sum(fn(*qkv) * probe)
 
-  ours = jax.value_and_grad(lambda t: loss(
-      lambda q, k, v: feature_attention(q, k, v, qf, kf, jnp.asarray(keys), "xla"), t))(qkv)
-  ref = jax.value_and_grad(lambda t: loss(lambda q, k, v: _masked_einsum(q, k, v, mask), t))(qkv)
+  ours = jax.jit(jax.value_and_grad(lambda t: loss(
+      lambda q, k, v: feature_attention(q, k, v, qf, kf, jnp.asarray(keys), "xla"), t)))(qkv)
+  ref = jax.jit(jax.value_and_grad(
+      lambda t: loss(lambda q, k, v: _masked_einsum(q, k, v, mask), t)))(qkv)
   np.testing.assert_allclose(ours[0], ref[0], rtol=1e-5)
   out = feature_attention(*qkv, qf, kf, jnp.asarray(keys), "xla")
   np.testing.assert_allclose(out, _masked_einsum(*qkv, mask), rtol=1e-5, atol=1e-6)  # every row
@@ -88,26 +89,52 @@ def test_feature_attention_equals_the_masked_attention_with_its_gradients():
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_tiny_octo_under_features_matches_the_einsum_path():
-  bo = load_bench("bench_octo")
-  ctx = bo.setup_preset("octo_cpu", 0, num_layers=1)
-  inp = ctx.host_inputs(3)
-  obs, task = inp["observation"], inp["task"]
-  obs["timestep_pad_mask"][0, 0] = False
-  obs["pad_mask_dict"]["image_wrist"][1, 1] = False
-  for k in task["pad_mask_dict"]:  # example 2 has no task at all: its prefix rows have no key
-    task["pad_mask_dict"][k][2] = False
-  results = {}
-  for impl in ("einsum", "xla_features"):
-    model = ctx.variant_model("fp32", impl, False)
+def test_block_transformer_under_features_matches_the_einsum_path():
+  """Octo's token groups through a BlockTransformer, padded timestep, dropped camera and an
+  example with no task included: the same outputs, loss and gradients as the einsum path."""
+  b, t, d = 3, 2, 16
+  rng = np.random.default_rng(2)
+  tok = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
+  task_mask = np.ones((b, 3), bool)
+  task_mask[2] = False  # no instruction
+  step_pad = np.ones((b, t), bool)
+  step_pad[0, 0] = False  # an episode's first frame
+  wrist = np.broadcast_to(step_pad[:, :, None], (b, t, 2)).copy()
+  wrist[1, 1] = False  # a dropped camera
+  prefix = [bt.PrefixGroup(tok(b, 3, d), jnp.asarray(task_mask), name="task_language",
+                           attention_rules=TASK_RULES)]
+  steps = [bt.TimestepGroup(tok(b, t, 4, d), jnp.asarray(np.broadcast_to(
+               step_pad[:, :, None], (b, t, 4))), name="obs_primary", attention_rules=OBS_RULES),
+           bt.TimestepGroup(tok(b, t, 2, d), jnp.asarray(wrist), name="obs_wrist",
+                            attention_rules=OBS_RULES),
+           bt.TimestepGroup(tok(b, t, 3, d), jnp.asarray(np.broadcast_to(
+               task_mask[:, None], (b, t, 3))), name="obs_task_language",
+               attention_rules=OBS_RULES),
+           bt.TimestepGroup(tok(b, t, 1, d), jnp.ones((b, t, 1), bool), name="readout_action",
+                            attention_rules={**OBS_RULES, "readout_action": "CAUSAL"})]
+  kwargs = dict(num_layers=2, mlp_dim=32, num_attention_heads=2, dropout_rate=0.0,
+                attention_dropout_rate=0.0)
+  probe = tok(b, 3 + t * 10, d)
 
-    def loss(params, model=model):
-      return model.module.apply({"params": params}, obs, task, obs["timestep_pad_mask"],
-                                inp["action"], inp["action_pad_mask"], train=True,
-                                method="loss", rngs={"dropout": jax.random.PRNGKey(0)})[0]
+  def run(impl):
+    module = bt.BlockTransformer(kwargs, use_correct_attention=True, attention_impl=impl)
+    params = bt.BlockTransformer(kwargs, use_correct_attention=True).init(
+        jax.random.PRNGKey(0), prefix, steps, train=False)["params"]
 
-    results[impl] = jax.jit(jax.value_and_grad(loss))(model.params)
-  (l_ref, g_ref), (l_ours, g_ours) = results["einsum"], results["xla_features"]
+    def loss(params, tokens):
+      groups = [g.replace(tokens=x) for g, x in zip(prefix + steps, tokens)]
+      pre, ts = module.apply({"params": params}, groups[:1], groups[1:], train=False)
+      out = jnp.concatenate([pre[0].tokens] + [g.tokens.reshape(b, -1, d) for g in ts], axis=1)
+      return jnp.sum(out * probe), out
+
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
+        params, [g.tokens for g in prefix + steps])
+
+  (l_ours, out_ours), g_ours = run("xla_features")
+  (l_ref, out_ref), g_ref = run("einsum")
+  np.testing.assert_allclose(out_ours, out_ref, rtol=1e-4, atol=1e-5)  # every row, keyless ones too
   np.testing.assert_allclose(l_ours, l_ref, rtol=1e-5)
-  for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref)):
-    np.testing.assert_allclose(a, b, rtol=1e-3, atol=2e-5)
+  leaves = list(zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref)))
+  assert len(leaves) > 10
+  for a, b_ in leaves:
+    np.testing.assert_allclose(a, b_, rtol=1e-4, atol=1e-5)
