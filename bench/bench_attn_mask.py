@@ -61,7 +61,8 @@ from bench_norm_grads import DTYPES, check_dtype_and_timing, comma_choices, time
 from mjx_octo.config import cli, write_json  # noqa: E402
 from mjx_octo.octo.components.block_transformer import rule_mask  # noqa: E402
 from mjx_octo.octo.components.mask_features import (  # noqa: E402
-    feature_attention, mask_rectangles)
+    feature_attention, mask_features, padded_head_dim)
+from mjx_octo.octo.components.transformer import attention_weights  # noqa: E402
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES  # noqa: E402
 
 VARIANTS = ("full_mask", "rule_b1", "no_mask", "blocks_bias", "blocks_padding", "mask_features",
@@ -96,13 +97,8 @@ def query_blocks(rules: np.ndarray, min_rows: int = MIN_BLOCK_ROWS) -> tuple[Blo
 
 def masked_einsum_attention(q: jax.Array, k: jax.Array, v: jax.Array,
                             mask: Optional[jax.Array]) -> jax.Array:
-  """(B, T, H, hd) attention with fp32 logits, masked logits at the float32 minimum (as flax)."""
-  q = q / jnp.sqrt(q.shape[-1]).astype(q.dtype)
-  logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
-  if mask is not None:
-    logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
-  weights = jax.nn.softmax(logits, axis=-1)
-  return jnp.einsum("...hqk,...khd->...qhd", weights.astype(v.dtype), v)
+  """(B, T, H, hd) attention as the model's einsum path computes it."""
+  return jnp.einsum("...hqk,...khd->...qhd", attention_weights(q, k, mask).astype(v.dtype), v)
 
 
 def block_attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: Optional[jax.Array],
@@ -155,13 +151,17 @@ class BenchAttnMaskConfig:
   out: Optional[str] = None
 
 
+def camera_tokens(cfg: BenchAttnMaskConfig) -> list[int]:
+  return [int(n) for n in cfg.image_tokens.split(",") if n]
+
+
 def octo_layout(cfg: BenchAttnMaskConfig) -> tuple[np.ndarray, np.ndarray, list[str]]:
   """Octo's (N, N) rule mask, each token's group, with the readouts moved to the end.
 
   The groups and rules are the model's own (octo_module's TASK_RULES/OBS_RULES and its readout
   rule), in its order: the task prefix, then per step the cameras, the repeated task, the readouts.
   """
-  cams = [int(n) for n in cfg.image_tokens.split(",") if n]
+  cams = camera_tokens(cfg)
   names = [f"obs_cam{i}" for i in range(len(cams))]
   prefix = [("task_language", cfg.task_tokens, TASK_RULES)]
   steps = [(n, c, OBS_RULES) for n, c in zip(names, cams)]
@@ -177,7 +177,7 @@ def octo_layout(cfg: BenchAttnMaskConfig) -> tuple[np.ndarray, np.ndarray, list[
 def key_mask(cfg: BenchAttnMaskConfig, order: np.ndarray) -> np.ndarray:
   """(B, N): the first step's camera tokens padded out for ``padded_fraction`` of the examples,
   as timestep_pad_mask does at an episode's start (the repeated task tokens stay valid)."""
-  cams = [int(n) for n in cfg.image_tokens.split(",") if n]
+  cams = camera_tokens(cfg)
   per_step = sum(cams) + cfg.task_tokens + cfg.readouts
   n = cfg.task_tokens + cfg.window * per_step
   valid = np.ones((cfg.batch, n), bool)
@@ -198,11 +198,11 @@ def attention(variant: str, q, k, v, rules: np.ndarray, keys: jax.Array, impl: s
   if variant == "no_mask":
     return jax.nn.dot_product_attention(q, k, v, implementation=impl)
   if variant in ("mask_features", "no_mask_padded"):
-    qf, kf = (jnp.asarray(f) for f in mask_rectangles(rules))
+    feats = mask_features(rules, keys, q.shape[0])
     if variant == "mask_features":
-      return feature_attention(q, k, v, qf, kf, keys, impl)
+      return feature_attention(q, k, v, feats, impl)
     hd = q.shape[-1]
-    pad = -(-(hd + qf.shape[1] + 1) // 8) * 8 - hd
+    pad = padded_head_dim(hd, feats.query.shape[-1]) - hd
     wide = [jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, pad))) for x in (q, k, v)]
     return jax.nn.dot_product_attention(*wide, scale=1.0 / np.sqrt(hd),
                                         implementation=impl)[..., :hd]
@@ -280,9 +280,9 @@ def run(cfg: BenchAttnMaskConfig) -> dict:
           f"vs full_mask {r['max_rel_diff_vs_full_mask']:.1e}", flush=True)
   dev = jax.devices()[0]
   allowed = float(rules.mean())
-  features = mask_rectangles(rules)[0].shape[1] + 1  # and one for the key mask
+  features = mask_features(rules, keys_padded[:1], 1).query.shape[-1]  # with the key mask's
   result = {"mask_features": features,
-            "padded_head_dim": -(-(cfg.head_dim + features) // 8) * 8,
+            "padded_head_dim": padded_head_dim(cfg.head_dim, features),
             "config": dataclasses.asdict(cfg), "device": dev.device_kind,
             "platform": dev.platform, "jax_version": jax.__version__, "tokens": n,
             "rule_mask_true_fraction": allowed,

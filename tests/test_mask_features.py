@@ -12,7 +12,7 @@ import pytest
 from mjx_octo.octo.components import block_transformer as bt
 from mjx_octo.octo.components.block_transformer import rule_mask
 from mjx_octo.octo.components.mask_features import (MAX_FEATURES, feature_attention,
-                                                    mask_rectangles)
+                                                    mask_features, mask_rectangles)
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES
 
 
@@ -41,10 +41,10 @@ def test_octo_mask_needs_few_features():
 
 def test_a_head_too_wide_for_cudnn_is_an_error_naming_the_impl():
   rules = np.tril(np.ones((30, 30), bool))  # 29 forbidding rows: 64 + 29 + 1 pads to 96, fits
-  qf, kf = (jnp.asarray(f) for f in mask_rectangles(rules))
+  feats = mask_features(rules, jnp.ones((1, 30), bool), 1)
   q = jnp.zeros((1, 30, 1, 120))  # 120 + 30 pads to 152
   with pytest.raises(ValueError, match="cudnn_features.*above cuDNN's 128"):
-    feature_attention(q, q, q, qf, kf, jnp.ones((1, 30), bool), "cudnn")
+    feature_attention(q, q, q, feats, "cudnn")
 
 
 def test_too_many_distinct_rows_is_an_error_naming_the_limit():
@@ -70,17 +70,17 @@ def test_feature_attention_equals_the_masked_attention_with_its_gradients():
   qkv = [jnp.asarray(rng.standard_normal((3, n, 2, 8)), jnp.float32) for _ in range(3)]
   probe = jnp.asarray(rng.standard_normal((3, n, 2, 8)), jnp.float32)
   mask = jnp.logical_and(jnp.asarray(rules)[None, None], jnp.asarray(keys)[:, None, None, :])
-  qf, kf = (jnp.asarray(f) for f in mask_rectangles(rules))
+  feats = mask_features(rules, jnp.asarray(keys), 3)
 
   def loss(fn, qkv):
     return jnp.sum(fn(*qkv) * probe)
 
   ours = jax.jit(jax.value_and_grad(lambda t: loss(
-      lambda q, k, v: feature_attention(q, k, v, qf, kf, jnp.asarray(keys), "xla"), t)))(qkv)
+      lambda q, k, v: feature_attention(q, k, v, feats, "xla"), t)))(qkv)
   ref = jax.jit(jax.value_and_grad(
       lambda t: loss(lambda q, k, v: _masked_einsum(q, k, v, mask), t)))(qkv)
   np.testing.assert_allclose(ours[0], ref[0], rtol=1e-5)
-  out = feature_attention(*qkv, qf, kf, jnp.asarray(keys), "xla")
+  out = feature_attention(*qkv, feats, "xla")
   np.testing.assert_allclose(out, _masked_einsum(*qkv, mask), rtol=1e-5, atol=1e-6)  # every row
   np.testing.assert_allclose(out[1, :3], jnp.broadcast_to(qkv[2][1].mean(0), (3, 2, 8)),
                              rtol=1e-5, atol=1e-6)  # the keyless rows: v's mean, as flax gives

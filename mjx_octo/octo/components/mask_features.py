@@ -13,12 +13,13 @@ that is a multiple of 8 (zeros in v); the output and the gradients drop the padd
 
 A query row whose every key is masked (the task prefix when an example has no instruction) gets
 uniform weights over all keys under the masked call (every logit at the float32 minimum); here
-such rows are found from the features and the key mask and given the mean of v, as there.
+such rows are found from the rule mask and the key mask and given the mean of v, as there.
+The features are built once per forward pass (``mask_features``) and shared by every layer.
 """
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -47,43 +48,57 @@ def mask_rectangles(rules: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return queries.astype(np.float32), keys.astype(np.float32)
 
 
-def feature_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_feats: jax.Array,
-                      key_feats: jax.Array, key_mask: Optional[jax.Array], implementation: str,
-                      multiple: int = 8) -> jax.Array:
-  """Self-attention of (B, N, H, hd) q, k, v under the rule mask that ``mask_rectangles`` made
-  ``query_feats`` and ``key_feats`` (N, R) from, AND ``key_mask`` (B, N)."""
+class MaskFeatures(NamedTuple):
+  """One forward pass's mask as features: the same for every layer, so built once."""
+  query: jax.Array  # (B, N, E): 1 where a feature applies to the query, else 0
+  key: jax.Array  # (B, N, E): -LARGE where the feature forbids the key, else 0
+  has_key: jax.Array  # (B, N): whether the query row keeps any key at all
+
+
+def padded_head_dim(head_dim: int, features: int, multiple: int = 8) -> int:
+  """The head width with the features appended, rounded up to ``multiple``."""
+  return -(-(head_dim + features) // multiple) * multiple
+
+
+def mask_features(rules: np.ndarray, key_mask: Optional[jax.Array], batch: int) -> MaskFeatures:
+  """The static (N, N) ``rules`` AND ``key_mask`` (B, N) as features, the rule part from
+  ``mask_rectangles`` and, with a key mask, one more: every query, each example's padded keys."""
+  rules = np.asarray(rules, bool)
+  n = rules.shape[0]
+  query_rect, key_rect = mask_rectangles(rules)
+  qf = jnp.broadcast_to(jnp.asarray(query_rect)[None], (batch, n, query_rect.shape[1]))
+  kf = jnp.broadcast_to(jnp.asarray(-LARGE * key_rect)[None], (batch, n, key_rect.shape[1]))
+  valid = jnp.ones((batch, n)) if key_mask is None else jnp.asarray(key_mask, jnp.float32)
+  if key_mask is not None:
+    qf = jnp.concatenate([qf, jnp.ones((batch, n, 1), qf.dtype)], axis=-1)
+    kf = jnp.concatenate([kf, ((valid - 1.0) * LARGE)[..., None]], axis=-1)
+  has_key = valid @ jnp.asarray(rules, jnp.float32).T > 0  # (B, N): a query's allowed valid keys
+  return MaskFeatures(qf, kf, has_key)
+
+
+def feature_attention(q: jax.Array, k: jax.Array, v: jax.Array, feats: MaskFeatures,
+                      implementation: str, multiple: int = 8) -> jax.Array:
+  """Self-attention of (B, N, H, hd) q, k, v under the mask that ``feats`` encode."""
   b, n, h, hd = q.shape
-  if query_feats.shape[0] != n or key_feats.shape != query_feats.shape:
-    raise ValueError(f"mask features: {query_feats.shape} and {key_feats.shape} do not match "
-                     f"{n} tokens")
-  qf = jnp.asarray(query_feats, jnp.float32)
-  kf = -LARGE * jnp.asarray(key_feats, jnp.float32)
-  qf = jnp.broadcast_to(qf[None], (b, n, qf.shape[1]))
-  kf = jnp.broadcast_to(kf[None], (b, n, kf.shape[1]))
-  if key_mask is not None:  # one more feature: every query, each example's padded keys
-    qf = jnp.concatenate([qf, jnp.ones((b, n, 1), qf.dtype)], axis=-1)
-    pad = jnp.where(jnp.asarray(key_mask, bool), 0.0, -LARGE)[..., None]
-    kf = jnp.concatenate([kf, pad.astype(kf.dtype)], axis=-1)
-  extra = qf.shape[-1]
-  width = -(-(hd + extra) // multiple) * multiple
+  if feats.query.shape[:2] != (b, n) or feats.key.shape != feats.query.shape:
+    raise ValueError(f"mask features: {feats.query.shape} and {feats.key.shape} do not match "
+                     f"{(b, n)} tokens")
+  extra = feats.query.shape[-1]
+  width = padded_head_dim(hd, extra, multiple)
   fill = width - hd - extra
   if implementation == "cudnn" and width > CUDNN_MAX_HEAD_DIM:
     raise ValueError(f"attention_impl cudnn_features: head width {hd} + {extra} mask features "
                      f"pads to {width}, above cuDNN's {CUDNN_MAX_HEAD_DIM}; use attention_impl "
                      "cudnn")
 
-  def widen(x, feats):
-    feats = jnp.broadcast_to(feats[:, :, None, :], (b, n, h, extra)).astype(x.dtype)
-    parts = [x, jax.lax.stop_gradient(feats)]
+  def widen(x, f):
+    f = jnp.broadcast_to(f[:, :, None, :], (b, n, h, extra)).astype(x.dtype)
+    parts = [x, jax.lax.stop_gradient(f)]
     if fill:
       parts.append(jnp.zeros((b, n, h, fill), x.dtype))
     return jnp.concatenate(parts, axis=-1)
 
-  zeros = jnp.zeros((b, n, extra), jnp.float32)
-  out = jax.nn.dot_product_attention(widen(q, qf), widen(k, kf), widen(v, zeros),
-                                     scale=1.0 / np.sqrt(hd), implementation=implementation)
-  out = out[..., :hd]
-  valid = jnp.ones((b, n)) if key_mask is None else jnp.asarray(key_mask, jnp.float32)
-  allowed = 1.0 - (jnp.asarray(query_feats) @ jnp.asarray(key_feats).T > 0)  # the rule mask
-  has_key = (allowed @ valid.T).T > 0  # (B, N)
-  return jnp.where(has_key[:, :, None, None], out, jnp.mean(v, axis=1, keepdims=True))
+  out = jax.nn.dot_product_attention(
+      widen(q, feats.query), widen(k, feats.key), widen(v, jnp.zeros_like(feats.query)),
+      scale=1.0 / np.sqrt(hd), implementation=implementation)[..., :hd]
+  return jnp.where(feats.has_key[:, :, None, None], out, jnp.mean(v, axis=1, keepdims=True))

@@ -17,13 +17,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_octo.octo.components.mask_features import feature_attention, mask_rectangles
+from mjx_octo.octo.components.mask_features import MaskFeatures, feature_attention, mask_features
 
 Dtype = Any
 
 # "*_features": the mask as extra query/key features (mask_features.py) and the unmasked kernel
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "cudnn_features", "xla_features")
 FEATURE_IMPLS = {"cudnn_features": "cudnn", "xla_features": "xla"}
+
+
+def attention_weights(q: jax.Array, k: jax.Array, mask: Optional[jax.Array]) -> jax.Array:
+  """(B, T, H, hd) queries and keys -> (B, H, T, S) fp32 softmax weights; masked logits at the
+  float32 minimum, as flax fills them."""
+  q = q / jnp.sqrt(q.shape[-1]).astype(q.dtype)
+  logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
+  if mask is not None:
+    logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+  return jax.nn.softmax(logits, axis=-1)
 
 
 def _combine_mask(rule_mask: Optional[jax.Array], key_mask: Optional[jax.Array],
@@ -49,8 +59,8 @@ class MultiHeadDotProductAttention(nn.Module):
 
   @nn.compact
   def __call__(self, inputs_q: jax.Array, inputs_kv: jax.Array, mask: Optional[jax.Array] = None,
-               *, deterministic: bool = True, mask_feats: Optional[tuple] = None,
-               key_mask: Optional[jax.Array] = None) -> jax.Array:
+               *, deterministic: bool = True,
+               mask_feats: Optional[MaskFeatures] = None) -> jax.Array:
     d = inputs_q.shape[-1]
     if d % self.num_heads:
       raise ValueError(f"attention: width {d} is not divisible by num_heads {self.num_heads}")
@@ -66,13 +76,9 @@ class MultiHeadDotProductAttention(nn.Module):
       if mask_feats is None or inputs_q is not inputs_kv:
         raise ValueError(f"attention_impl {self.attention_impl!r} needs the rule mask's features "
                          "(self-attention inside a Transformer with a rule mask)")
-      out = feature_attention(q, k, v, *mask_feats, key_mask, FEATURE_IMPLS[self.attention_impl])
+      out = feature_attention(q, k, v, mask_feats, FEATURE_IMPLS[self.attention_impl])
     elif self.attention_impl == "einsum" or use_dropout:
-      q = q / jnp.sqrt(head_dim).astype(q.dtype)
-      logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
-      if mask is not None:
-        logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
-      weights = jax.nn.softmax(logits, axis=-1)
+      weights = attention_weights(q, k, mask)
       if use_dropout:
         keep = jax.random.bernoulli(self.make_rng("dropout"), 1.0 - self.dropout_rate,
                                     weights.shape)
@@ -123,7 +129,7 @@ class Encoder1DBlock(nn.Module):
   @nn.compact
   def __call__(self, inputs: jax.Array, rule_mask: Optional[jax.Array],
                key_mask: Optional[jax.Array], deterministic: bool,
-               mask_feats: Optional[tuple] = None) -> jax.Array:
+               mask_feats: Optional[MaskFeatures] = None) -> jax.Array:
     if inputs.ndim != 3:
       raise ValueError(f"encoder block expects (batch, seq, width), got {inputs.shape}")
     mask = _combine_mask(rule_mask, key_mask, inputs.shape[:1])
@@ -131,7 +137,7 @@ class Encoder1DBlock(nn.Module):
     x = MultiHeadDotProductAttention(
         num_heads=self.num_heads, dtype=self.dtype, dropout_rate=self.attention_dropout_rate,
         attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic,
-                                            mask_feats=mask_feats, key_mask=key_mask)
+                                            mask_feats=mask_feats)
     x = nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
     x = x + inputs
     y = nn.LayerNorm(dtype=self.dtype)(x)
@@ -169,7 +175,7 @@ class Transformer(nn.Module):
     if self.attention_impl in FEATURE_IMPLS:
       if rule_mask is None:
         raise ValueError(f"attention_impl {self.attention_impl!r} needs a static rule mask")
-      feats = tuple(jnp.asarray(f) for f in mask_rectangles(np.asarray(rule_mask, bool)))
+      feats = mask_features(np.asarray(rule_mask, bool), key_mask, x.shape[0])
     for i in range(self.num_layers):
       x = block_cls(mlp_dim=self.mlp_dim, num_heads=self.num_attention_heads, dtype=self.dtype,
                     dropout_rate=self.dropout_rate,
