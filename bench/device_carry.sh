@@ -11,16 +11,7 @@ cd "$(dirname "$0")/.."
 PINNED="mujoco mujoco-mjx brax ml-collections tensorboardX tyro"
 EXTRA="trimesh==5.2.5 jaxopt==0.8.5 glfw==2.11.1 pyopengl==4.0.0 docstring_parser==0.18.0 typeguard==4.7.0"
 # shellcheck disable=SC2086
-pins=$(python3 - $PINNED <<'PY'
-import re, sys, tomllib
-deps = tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]
-pins = {re.split(r"[=<>!~ ;\[]", d)[0].lower(): d for d in deps}
-missing = [n for n in sys.argv[1:] if n.lower() not in pins]
-if missing:
-  sys.exit(f"device_carry: pyproject.toml pins no {missing}")
-print(" ".join(pins[n.lower()] for n in sys.argv[1:]))
-PY
-)
+pins=$(python3 scripts/pins.py $PINNED)
 if [[ ${1:-} == --list ]]; then
   printf '%s\n' $pins $EXTRA
   exit 0

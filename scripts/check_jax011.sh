@@ -15,13 +15,8 @@ V=.venv312
 [[ -x $V/bin/python ]] || "$PY" -m venv $V
 # JAX 0.11.2 and numpy 2.5.2 as on the device image; the rest from pyproject.toml's pins,
 # minus its JAX/numpy lines, which name the Python 3.11 set.
-pins=$("$PY" - <<'PY'
-import re, tomllib
-deps = tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]
-print(" ".join(d for d in deps if not re.match(r"(jax|jaxlib|numpy)\b", d)))
-PY
-)
-test_pins=$("$PY" -c 'import tomllib; print(" ".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]["test"]))')
+pins=$("$PY" scripts/pins.py --all-but jax jaxlib numpy)
+test_pins=$("$PY" scripts/pins.py --extra test)
 $V/bin/python -m pip install -q --upgrade pip
 # shellcheck disable=SC2086
 $V/bin/python -m pip install -q "jax==0.11.2" "jaxlib==0.11.2" "numpy==2.5.2" $pins $test_pins

@@ -325,8 +325,10 @@ def test_device_carry_takes_the_project_pins_and_names_each_package_once():
 
 
 def test_device_carry_names_a_pin_pyproject_lacks(tmp_path):
-  (tmp_path / "bench").mkdir()
+  for d in ("bench", "scripts"):
+    (tmp_path / d).mkdir()
   shutil.copy(REPO / "bench" / "device_carry.sh", tmp_path / "bench")
+  shutil.copy(REPO / "scripts" / "pins.py", tmp_path / "scripts")
   deps = [d for d in _project_deps() if not d.startswith("brax")]
   (tmp_path / "pyproject.toml").write_text(
       "[project]\ndependencies = [" + ", ".join(f'"{d}"' for d in deps) + "]\n")
