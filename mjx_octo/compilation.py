@@ -88,6 +88,43 @@ def threefry_gpu_kernel(enabled: bool = True) -> contextlib.AbstractContextManag
   return state(True)
 
 
+def _atomic_cache_writes() -> None:
+  """Make JAX's disk cache write each entry to a temp name and rename it into place.
+
+  JAX writes an entry straight to its final name and reads any name that exists, so a second
+  process sharing the directory (two eval sweeps, or the test suite's workers) could read a
+  half-written program; JAX then warns and compiles again at best. With eviction on
+  (``jax_compilation_cache_max_size``) JAX holds a file lock of its own, so that path is left
+  as it is, as is a JAX whose cache class lacks the attributes this relies on.
+  """
+  try:
+    from jax._src import lru_cache
+  except ImportError:
+    return
+  cls = getattr(lru_cache, "LRUCache", None)
+  suffix = getattr(lru_cache, "_CACHE_SUFFIX", None)
+  if cls is None or suffix is None or getattr(cls.put, "atomic_rename", False):
+    return
+  jax_put = cls.put
+
+  def put(self, key: str, value: bytes) -> None:
+    where = os.fspath(getattr(self, "path", ""))
+    if getattr(self, "eviction_enabled", True) or not key or not where or "://" in where:
+      return jax_put(self, key, value)  # JAX's own locking, or a remote store such as gs://
+    final = Path(where) / f"{key}{suffix}"
+    if final.exists():
+      return
+    tmp = final.with_name(f".{final.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+      tmp.write_bytes(value)
+      os.replace(tmp, final)
+    finally:
+      tmp.unlink(missing_ok=True)
+
+  put.atomic_rename = True
+  cls.put = put
+
+
 CACHE_OFF = ("none", "", *OFF_WORDS)  # --compile-cache values that mean no cache
 
 
@@ -107,6 +144,7 @@ def enable_compile_cache(path: str | None) -> Path | None:
       compilation_cache.reset_cache()
     return None
   cache = Path(path).expanduser()
+  _atomic_cache_writes()
   if jax.config.jax_compilation_cache_dir != str(cache):
     jax.config.update("jax_compilation_cache_dir", str(cache))
     from jax.experimental.compilation_cache import compilation_cache

@@ -30,16 +30,30 @@ def octo_reference() -> Path:
   return ref
 
 
+def shared_xla_cache(basetemp: Path) -> Path:
+  """The session's persistent XLA cache, given a worker's basetemp. Under pytest-xdist each
+  worker has a basetemp of its own (``popen-gwN``) inside the session's, and the cache sits in
+  the session's, so a program one worker compiled is read back by the other (the two often build
+  the same MJX env step or micro model train step); mjx_octo.compilation writes each entry under
+  a temp name and renames it, so neither reads one half-written."""
+  return (basetemp.parent if basetemp.name.startswith("popen-gw") else basetemp) / "ft_xla"
+
+
+@pytest.fixture(scope="session")
+def xla_cache(tmp_path_factory) -> Path:
+  """The dir the finetune tests pass as --compile-cache (conftest's own, already enabled)."""
+  return shared_xla_cache(tmp_path_factory.getbasetemp())
+
+
 @pytest.fixture(autouse=True, scope="module")
-def _shared_compile_cache(tmp_path_factory):
-  """One persistent XLA cache for the whole session (the dir the finetune tests pass as
-  --compile-cache): a program compiled by one module, such as the MJX env's reset and step or a
-  micro model's train step, is read back by a later one instead of compiled again, although
-  ``_release_compiled_programs`` drops the in-memory copies. Set again per module, as a test that
-  points JAX at a cache of its own (test_sac_teacher) leaves it there. The dir is new each session;
-  under pytest-xdist each worker has its own basetemp, so its own cache, never written by two."""
+def _shared_compile_cache(xla_cache):
+  """One persistent XLA cache for the whole session: a program compiled by one module, such as
+  the MJX env's reset and step or a micro model's train step, is read back by a later one instead
+  of compiled again, although ``_release_compiled_programs`` drops the in-memory copies. Set again
+  per module, as a test that points JAX at a cache of its own (test_sac_teacher) leaves it there.
+  The dir is new each session."""
   from mjx_octo.compilation import enable_compile_cache
-  enable_compile_cache(str(tmp_path_factory.getbasetemp() / "ft_xla"))
+  enable_compile_cache(str(xla_cache))
   yield
 
 

@@ -125,6 +125,40 @@ def test_an_off_word_turns_the_cache_off_even_after_a_directory(tmp_path):
   assert out == ["False False", "True True", "True True", "True True", "1 []"]
 
 
+def test_cache_entries_appear_whole_under_their_final_name(tmp_path, monkeypatch):
+  """Another process reading the same cache dir (the suite's second worker, a parallel eval)
+  sees an entry whole or not at all, and a failed write leaves nothing behind."""
+  import os
+  from pathlib import Path
+
+  from jax._src import lru_cache
+
+  from mjx_octo.compilation import enable_compile_cache
+  enable_compile_cache(str(tmp_path / "session"))  # patches JAX's cache class, as any run does
+  cache = lru_cache.LRUCache(str(tmp_path / "shared"), max_size=-1)
+  value = bytes(range(256)) * 4096
+  seen, real_replace = [], os.replace
+
+  def watch(src, dst):
+    seen.append((Path(dst).exists(), Path(src).read_bytes() == value))
+    real_replace(src, dst)
+
+  monkeypatch.setattr(os, "replace", watch)
+  cache.put("entry", value)
+  cache.put("entry", b"a later, different value")  # an entry once written is kept
+  assert seen == [(False, True)]
+  assert cache.get("entry") == value
+  assert [p.name for p in (tmp_path / "shared").iterdir()] == ["entry-cache"]
+
+  def fail(self, data):
+    raise OSError("disk full")
+
+  monkeypatch.setattr(Path, "write_bytes", fail)
+  with pytest.raises(OSError, match="disk full"):
+    cache.put("other", value)
+  assert [p.name for p in (tmp_path / "shared").iterdir()] == ["entry-cache"]
+
+
 # ---- threefry's GPU kernel for run-once programs (the model init) ----------------------------
 
 def _cuda_hlo(fn, *args) -> str:

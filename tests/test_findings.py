@@ -309,15 +309,14 @@ def micro_model(path: Path) -> Path:
 
 
 @pytest.mark.slow
-def test_cpu_smoke_end_to_end(tmp_path, tmp_path_factory, capsys):
+def test_cpu_smoke_end_to_end(tmp_path, xla_cache, capsys):
   """finding_cpu_smoke with the shipped teacher: demos once, two finetunes, two evals, the table."""
   pytest.importorskip("mjx_octo.envs.franka_reach")
   assert F.SHIPPED_TEACHER.exists()
-  cache = tmp_path_factory.getbasetemp() / "ft_xla"  # shared with test_finetune_e2e
   argv = ["--preset", "finding_cpu_smoke", "--out", str(tmp_path / "exp"), "--no-progress",
           "--model", str(micro_model(tmp_path / "micro.json"))]
   cfg = cli(F.FindingsConfig, argv)
-  cfg = dataclasses.replace(cfg, ft={**cfg.ft, "compile_cache": str(cache)})
+  cfg = dataclasses.replace(cfg, ft={**cfg.ft, "compile_cache": str(xla_cache)})
   doc = F.run(cfg, argv)
 
   out = tmp_path / "exp"

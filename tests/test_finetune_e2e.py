@@ -243,13 +243,12 @@ def test_policy_proprio_window_from_the_env_state():
 
 
 @pytest.mark.slow
-def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
+def test_tiny_pipeline_end_to_end(tmp_path, xla_cache):
   pytest.importorskip("mjx_octo.envs.franka_reach")
   from test_dataset import random_teacher
   from train import octo_ft
   from train.collect_demos import main as collect_demos
 
-  cache = tmp_path_factory.getbasetemp() / "ft_xla"  # conftest's session cache, already enabled
   teacher = random_teacher(tmp_path / "teacher")
   # 2 episodes x 4 steps: test_dataset.py's rollout, read back from the session's XLA cache; and
   # 8 frames, as many as finding_cpu_smoke's demos of the shipped teacher (3 + 2 + 2 + 1 steps)
@@ -263,7 +262,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   res = octo_ft.main(micro_run_args(tmp_path, **{
       "num-steps": 2, "batch-size": 2, "checkpoint-every": 2, "num-envs": 2, "eval-max-steps": 3,
       "eval-every": 1, "optim.warmup-steps": 20,
-      "video-episodes": 1, "render-workers": 1, "compile-cache": cache}))
+      "video-episodes": 1, "render-workers": 1, "compile-cache": xla_cache}))
   run = tmp_path / "run"
   assert res["status"] == "done" and res["steps"] == 2
   assert res["init"].startswith("no pretrained weights: training from scratch")
@@ -303,7 +302,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, tmp_path_factory):
   assert action.shape == (2, 7) and np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1)
 
 
-def test_pretrained_official_checkpoint_head_swapped(tmp_path, tmp_path_factory, octo_reference):
+def test_pretrained_official_checkpoint_head_swapped(tmp_path, xla_cache, octo_reference):
   """--pretrained with the official tiny checkpoint: backbone copied, head fresh, T5 frozen."""
   import flax.traverse_util as tu
 
@@ -317,7 +316,7 @@ def test_pretrained_official_checkpoint_head_swapped(tmp_path, tmp_path_factory,
   # action chunks of 2: test_octo_model.py's head swap, which reads this init from the XLA cache
   res = octo_ft.main(micro_run_args(tmp_path, **{
       "pretrained": ckpt, "num-steps": 2, "action-horizon": 2,
-      "compile-cache": tmp_path_factory.getbasetemp() / "ft_xla"}))
+      "compile-cache": xla_cache}))
   assert res["status"] == "done"
   assert res["init"].startswith(f"--pretrained {ckpt}: backbone loaded, action head swapped")
   assert "copied 91, reinitialised 27" in res["init"]

@@ -41,7 +41,7 @@ def two_device_env() -> dict[str, str]:
                         " --xla_force_host_platform_device_count=2").strip()}
 
 
-def test_two_devices_match_one(tmp_path, tmp_path_factory):
+def test_two_devices_match_one(tmp_path, xla_cache):
   write_tiny_dataset(tmp_path / "data")
   # The held-out demos as a dataset of their own: the 1-device run then trains on the very shapes
   # test_finetune_resume.py's reference run and test_finetune_validation.py train on, and on
@@ -49,7 +49,7 @@ def test_two_devices_match_one(tmp_path, tmp_path_factory):
   write_tiny_dataset(tmp_path / "val", lengths=(5, 3), seed=1)
   micro_model_preset(tmp_path / "micro.json")
   common = {"num-steps": 3, "batch-size": 4, "checkpoint-every": 3, "val-dataset": tmp_path / "val",
-            "compile-cache": tmp_path_factory.getbasetemp() / "ft_xla"}
+            "compile-cache": xla_cache}
   from train import octo_ft
   one = octo_ft.main(micro_run_args(tmp_path, out=tmp_path / "one", **common))
   assert one["devices"] == 1 and one["status"] == "done"

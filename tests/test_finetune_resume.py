@@ -17,6 +17,7 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import shared_xla_cache
 from test_finetune_data import micro_model_preset, micro_run_args, write_tiny_dataset
 from mjx_octo.finetune import checkpointing as C
 
@@ -32,7 +33,7 @@ def work(tmp_path_factory):
 
 
 def args(work, out, **over):
-  return micro_run_args(work, out=work / out, **{"compile-cache": work.parent / "ft_xla", **over})
+  return micro_run_args(work, out=work / out, **{"compile-cache": shared_xla_cache(work.parent), **over})
 
 
 def params_at(run_dir: Path, step: int):

@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import shared_xla_cache
 from test_finetune_data import make_arrays, micro_model_preset, micro_run_args, place, \
     write_tiny_dataset
 from mjx_octo.finetune import data as D
@@ -84,7 +85,7 @@ def work(tmp_path_factory):
 
 
 def args(work, out, **over):
-  return micro_run_args(work, out=work / out, **{"compile-cache": work.parent / "ft_xla", **over})
+  return micro_run_args(work, out=work / out, **{"compile-cache": shared_xla_cache(work.parent), **over})
 
 
 def rows(run_dir):
