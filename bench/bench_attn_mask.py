@@ -18,18 +18,20 @@ attention layer's forward and backward, several ways, on the same q, k, v:
   blocks_padding the same blocks with no bias: each call's key count as ``key_value_seq_lengths``
                  on the whole k and v (cuDNN's padding mask, so no copies of k and v). Equal to
                  full_mask only where no key is padded, so it is the split's ceiling;
-  mask_features  the model's ``attention_impl="cudnn_features"`` (octo/components/
-                 mask_features.py): the rule mask and the key mask as a few extra query/key
-                 features of 0, 1 and -LARGE, the heads padded to a multiple of 8, and cuDNN's
-                 unmasked kernel. The same attention as full_mask;
+  mask_features  the rule mask and the key mask as a few extra query/key features of 0, 1 and
+                 -LARGE (bench/mask_features.py), the heads padded to a multiple of 8, and
+                 cuDNN's unmasked kernel. The same attention as full_mask;
   no_mask_padded no mask at mask_features' padded head width (its ceiling).
 
 On an H200 (2026-12-25, docs/BENCHMARKS.md) full_mask took 8.62 ms, no_mask 5.55, rule_b1 8.00,
 blocks_bias 11.73 and blocks_padding 8.99: the mask costs cuDNN about a third of the layer, but
 splitting it costs more (the slices of q, k and v, their gradients' pads and adds, the extra
 calls), and the model's step with the split (``attention_impl="cudnn_blocks"`` at commit f436f28,
-since taken out) ran 331.6 ms against 288.9. So the split lives here only. ``mask_features`` and
-``no_mask_padded`` came after that run; on a GPU they are owed.
+since taken out) ran 331.6 ms against 288.9. So the split lives here only. A second H200 run
+(2026-12-25) timed the features too: mask_features 10.29 ms against full_mask's 8.31 and
+no_mask's 5.39, because padding the heads from 64 to 72 alone costs more than the mask
+(no_mask_padded 8.61 ms), and the model's step with them (``attention_impl="cudnn_features"``
+at commit 840ccb6, since taken out) ran 315.8 ms against 294.0. So they live here only too.
 
 Each row has the step time (variants in turns over --rounds), its rate counted as dense attention
 (4 * B * H * N^2 * hd per pass, three passes) and its largest difference from full_mask's output
@@ -60,10 +62,9 @@ import mjx_octo  # noqa: E402,F401  (installs the JAX compat shim)
 from bench_norm_grads import DTYPES, check_dtype_and_timing, comma_choices, time_in_turns  # noqa: E402
 from mjx_octo.config import cli, write_json  # noqa: E402
 from mjx_octo.octo.components.block_transformer import rule_mask  # noqa: E402
-from mjx_octo.octo.components.mask_features import (  # noqa: E402
-    feature_attention, mask_features, padded_head_dim)
 from mjx_octo.octo.components.transformer import attention_weights  # noqa: E402
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES  # noqa: E402
+from mask_features import feature_attention, mask_features, padded_head_dim  # noqa: E402
 
 VARIANTS = ("full_mask", "rule_b1", "no_mask", "blocks_bias", "blocks_padding", "mask_features",
             "no_mask_padded")

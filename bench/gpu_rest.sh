@@ -143,13 +143,10 @@ stage_env_ab sample_gemm_ab MJX_OCTO_SAMPLE_GEMM "${SG_WAYS:-default cublaslt}" 
   bench_octo_sample 1
 # what Octo's mask costs cuDNN attention: one layer at the b256 step's shapes with the model's
 # (B, 1, N, N) mask, a (1, 1, N, N) one, none, and split into key-prefix blocks (bench_attn_mask.py).
-# On an H200 (2026-12-25) no mask was 1.55x faster and both splits slower than the whole mask;
-# since then it also times the mask as extra query/key features (mask_features), which lets
-# cuDNN run its unmasked kernel, then the b256 step with those features against the shipped one.
-# Alone:  ONLY=attn_mask,features_ab DEADLINE=450 bash bench/gpu_rest.sh
+# On an H200 (2026-12-25) no mask was 1.55x faster and both splits slower than the whole mask,
+# as was the mask as extra query/key features (mask_features, heads padded 64 -> 72).
+# Alone:  ONLY=attn_mask DEADLINE=200 bash bench/gpu_rest.sh
 stage attn_mask 180 python3 bench/bench_attn_mask.py --out "$R/bench_attn_mask.json"
-stage features_ab 240 python3 bench/bench_octo.py --presets octo_base \
-  --rows train:256:bf16:cudnn,train:256:bf16:cudnn_features --out "$R/bench_octo_features.json"
 stage_render  # EGL frames/s, mjr_readPixels against pixel-buffer read-back, side by side
 stage demos_10k 150 python3 bench/bench_demos.py --teacher $TEACHER --num-envs 10000 \
   --e2e-episodes 10000 --gl-backend egl --out $R/bench_demos_10k.json
@@ -167,5 +164,5 @@ for f in sac sac_warm sac_noautotune; do echo "--- $f"; grep -h "first eval\|XLA
 for f in param_grads_ab xla_flags_ab sample_gemm_ab; do echo "--- $f runs"
   grep -h "^\[$f\]\|^| train step\|^| sample" $R/logs/$f.log 2>/dev/null | cut -c1-160; done
 for f in init ft_bench octo_b256 octo_attn octo_hlo hlo_join norm_grads mlp_epilogue xla_flags_ab \
-  param_grads_ab sample_gemm_ab attn_mask features_ab render demos_10k demos; do
+  param_grads_ab sample_gemm_ab attn_mask render demos_10k demos; do
   echo "--- $f"; tail -n 12 $R/logs/$f.log 2>/dev/null | cut -c1-220; done

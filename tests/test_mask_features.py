@@ -1,7 +1,6 @@
-"""The attention mask as extra query/key features (attention_impl "*_features") is the same
-attention as the masked one: its rectangles cover exactly the forbidden pairs, and Octo's token
-groups through a BlockTransformer give the einsum path's outputs, loss and gradients, padded
-timesteps, a dropped camera and a missing task included."""
+"""bench/mask_features.py, the attention mask as extra query/key features, is the same attention
+as the masked one: its rectangles cover exactly the forbidden pairs, and its attention gives the
+masked einsum's outputs and gradients, a padded camera and a missing task included."""
 
 from __future__ import annotations
 
@@ -9,11 +8,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from mjx_octo.octo.components import block_transformer as bt
+from bench_scripts import load_bench
+
 from mjx_octo.octo.components.block_transformer import rule_mask
-from mjx_octo.octo.components.mask_features import (MAX_FEATURES, feature_attention,
-                                                    mask_features, mask_rectangles)
 from mjx_octo.octo.octo_module import OBS_RULES, TASK_RULES
+
+mf = load_bench("mask_features")
+MAX_FEATURES, feature_attention = mf.MAX_FEATURES, mf.feature_attention
+mask_features, mask_rectangles = mf.mask_features, mf.mask_rectangles
 
 
 def octo_rules(window: int) -> np.ndarray:
@@ -43,7 +45,7 @@ def test_a_head_too_wide_for_cudnn_is_an_error_naming_the_impl():
   rules = np.tril(np.ones((30, 30), bool))  # 29 forbidding rows: 64 + 29 + 1 pads to 96, fits
   feats = mask_features(rules, jnp.ones((1, 30), bool), 1)
   q = jnp.zeros((1, 30, 1, 120))  # 120 + 30 pads to 152
-  with pytest.raises(ValueError, match="cudnn_features.*above cuDNN's 128"):
+  with pytest.raises(ValueError, match="under cudnn.*above cuDNN's 128"):
     feature_attention(q, q, q, feats, "cudnn")
 
 
@@ -87,54 +89,3 @@ def test_feature_attention_equals_the_masked_attention_with_its_gradients():
   for a, b in zip(ours[1], ref[1]):
     assert float(jnp.abs(b).max()) > 1e-3
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
-
-
-def test_block_transformer_under_features_matches_the_einsum_path():
-  """Octo's token groups through a BlockTransformer, padded timestep, dropped camera and an
-  example with no task included: the same outputs, loss and gradients as the einsum path."""
-  b, t, d = 3, 2, 16
-  rng = np.random.default_rng(2)
-  tok = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
-  task_mask = np.ones((b, 3), bool)
-  task_mask[2] = False  # no instruction
-  step_pad = np.ones((b, t), bool)
-  step_pad[0, 0] = False  # an episode's first frame
-  wrist = np.broadcast_to(step_pad[:, :, None], (b, t, 2)).copy()
-  wrist[1, 1] = False  # a dropped camera
-  prefix = [bt.PrefixGroup(tok(b, 3, d), jnp.asarray(task_mask), name="task_language",
-                           attention_rules=TASK_RULES)]
-  steps = [bt.TimestepGroup(tok(b, t, 4, d), jnp.asarray(np.broadcast_to(
-               step_pad[:, :, None], (b, t, 4))), name="obs_primary", attention_rules=OBS_RULES),
-           bt.TimestepGroup(tok(b, t, 2, d), jnp.asarray(wrist), name="obs_wrist",
-                            attention_rules=OBS_RULES),
-           bt.TimestepGroup(tok(b, t, 3, d), jnp.asarray(np.broadcast_to(
-               task_mask[:, None], (b, t, 3))), name="obs_task_language",
-               attention_rules=OBS_RULES),
-           bt.TimestepGroup(tok(b, t, 1, d), jnp.ones((b, t, 1), bool), name="readout_action",
-                            attention_rules={**OBS_RULES, "readout_action": "CAUSAL"})]
-  kwargs = dict(num_layers=2, mlp_dim=32, num_attention_heads=2, dropout_rate=0.0,
-                attention_dropout_rate=0.0)
-  probe = tok(b, 3 + t * 10, d)
-
-  def run(impl):
-    module = bt.BlockTransformer(kwargs, use_correct_attention=True, attention_impl=impl)
-    params = bt.BlockTransformer(kwargs, use_correct_attention=True).init(
-        jax.random.PRNGKey(0), prefix, steps, train=False)["params"]
-
-    def loss(params, tokens):
-      groups = [g.replace(tokens=x) for g, x in zip(prefix + steps, tokens)]
-      pre, ts = module.apply({"params": params}, groups[:1], groups[1:], train=False)
-      out = jnp.concatenate([pre[0].tokens] + [g.tokens.reshape(b, -1, d) for g in ts], axis=1)
-      return jnp.sum(out * probe), out
-
-    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
-        params, [g.tokens for g in prefix + steps])
-
-  (l_ours, out_ours), g_ours = run("xla_features")
-  (l_ref, out_ref), g_ref = run("einsum")
-  np.testing.assert_allclose(out_ours, out_ref, rtol=1e-4, atol=1e-5)  # every row, keyless ones too
-  np.testing.assert_allclose(l_ours, l_ref, rtol=1e-5)
-  leaves = list(zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_ref)))
-  assert len(leaves) > 10
-  for a, b_ in leaves:
-    np.testing.assert_allclose(a, b_, rtol=1e-4, atol=1e-5)

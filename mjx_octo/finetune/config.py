@@ -77,11 +77,8 @@ class FinetuneConfig:
   bf16: bool | None = None  # bf16 compute, fp32 params/optimiser; None = on for GPU/TPU, off on CPU
   steps_per_call: int = 1  # train steps fused into one jitted lax.scan (cuts dispatch overhead)
   # "auto": cuDNN fused attention on GPU with bf16 when it compiles at the model's shapes, else
-  # XLA's; einsum (the exact reference numerics) on CPU. "cudnn_features": the mask as extra
-  # query/key features and cuDNN's unmasked kernel (octo/components/mask_features.py; opt-in
-  # until measured in the model's step).
-  attention_impl: Literal["auto", "einsum", "xla", "cudnn", "cudnn_features",
-                          "xla_features"] = "auto"
+  # XLA's; einsum (the exact reference numerics) on CPU.
+  attention_impl: Literal["auto", "einsum", "xla", "cudnn"] = "auto"
   remat: bool = False  # rematerialise each transformer block in the backward pass (memory)
   compile_cache: str | None = "~/.cache/mjx_octo/jax"  # persistent XLA cache; none or off: off
   # --- data placement

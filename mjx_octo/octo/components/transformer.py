@@ -17,13 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_octo.octo.components.mask_features import MaskFeatures, feature_attention, mask_features
-
 Dtype = Any
 
-# "*_features": the mask as extra query/key features (mask_features.py) and the unmasked kernel
-ATTENTION_IMPLS = ("einsum", "xla", "cudnn", "cudnn_features", "xla_features")
-FEATURE_IMPLS = {"cudnn_features": "cudnn", "xla_features": "xla"}
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
 
 
 def attention_weights(q: jax.Array, k: jax.Array, mask: Optional[jax.Array]) -> jax.Array:
@@ -59,8 +55,7 @@ class MultiHeadDotProductAttention(nn.Module):
 
   @nn.compact
   def __call__(self, inputs_q: jax.Array, inputs_kv: jax.Array, mask: Optional[jax.Array] = None,
-               *, deterministic: bool = True,
-               mask_feats: Optional[MaskFeatures] = None) -> jax.Array:
+               *, deterministic: bool = True) -> jax.Array:
     d = inputs_q.shape[-1]
     if d % self.num_heads:
       raise ValueError(f"attention: width {d} is not divisible by num_heads {self.num_heads}")
@@ -72,12 +67,7 @@ class MultiHeadDotProductAttention(nn.Module):
     k = dense("key")(inputs_kv)
     v = dense("value")(inputs_kv)
     use_dropout = self.dropout_rate > 0.0 and not deterministic
-    if self.attention_impl in FEATURE_IMPLS and not use_dropout:
-      if mask_feats is None or inputs_q is not inputs_kv:
-        raise ValueError(f"attention_impl {self.attention_impl!r} needs the rule mask's features "
-                         "(self-attention inside a Transformer with a rule mask)")
-      out = feature_attention(q, k, v, mask_feats, FEATURE_IMPLS[self.attention_impl])
-    elif self.attention_impl == "einsum" or use_dropout:
+    if self.attention_impl == "einsum" or use_dropout:
       weights = attention_weights(q, k, mask)
       if use_dropout:
         keep = jax.random.bernoulli(self.make_rng("dropout"), 1.0 - self.dropout_rate,
@@ -128,16 +118,14 @@ class Encoder1DBlock(nn.Module):
 
   @nn.compact
   def __call__(self, inputs: jax.Array, rule_mask: Optional[jax.Array],
-               key_mask: Optional[jax.Array], deterministic: bool,
-               mask_feats: Optional[MaskFeatures] = None) -> jax.Array:
+               key_mask: Optional[jax.Array], deterministic: bool) -> jax.Array:
     if inputs.ndim != 3:
       raise ValueError(f"encoder block expects (batch, seq, width), got {inputs.shape}")
     mask = _combine_mask(rule_mask, key_mask, inputs.shape[:1])
     x = nn.LayerNorm(dtype=self.dtype)(inputs)
     x = MultiHeadDotProductAttention(
         num_heads=self.num_heads, dtype=self.dtype, dropout_rate=self.attention_dropout_rate,
-        attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic,
-                                            mask_feats=mask_feats)
+        attention_impl=self.attention_impl)(x, x, mask, deterministic=deterministic)
     x = nn.Dropout(rate=self.dropout_rate)(x, deterministic=deterministic)
     x = x + inputs
     y = nn.LayerNorm(dtype=self.dtype)(x)
@@ -171,17 +159,12 @@ class Transformer(nn.Module):
     block_cls = nn.remat(Encoder1DBlock, static_argnums=(4,)) if self.remat else Encoder1DBlock
     x = x.astype(self.dtype)
     rule = None if rule_mask is None else jnp.asarray(rule_mask)
-    feats = None
-    if self.attention_impl in FEATURE_IMPLS:
-      if rule_mask is None:
-        raise ValueError(f"attention_impl {self.attention_impl!r} needs a static rule mask")
-      feats = mask_features(np.asarray(rule_mask, bool), key_mask, x.shape[0])
     for i in range(self.num_layers):
       x = block_cls(mlp_dim=self.mlp_dim, num_heads=self.num_attention_heads, dtype=self.dtype,
                     dropout_rate=self.dropout_rate,
                     attention_dropout_rate=self.attention_dropout_rate,
                     attention_impl=self.attention_impl,
-                    name=f"encoderblock_{i}")(x, rule, key_mask, not train, feats)
+                    name=f"encoderblock_{i}")(x, rule, key_mask, not train)
     return nn.LayerNorm(name="encoder_norm", dtype=self.dtype)(x)
 
 

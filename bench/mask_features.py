@@ -1,5 +1,11 @@
 """Octo's attention mask as extra query/key features, so cuDNN can run its unmasked kernel.
 
+bench_attn_mask.py's ``mask_features`` row. It was the model's ``attention_impl="cudnn_features"``
+until an H200 timed it (2026-12-25): 10.29 ms a layer against the masked call's 8.31, and the b256
+step 315.8 ms against 294.0, since cuDNN at head width 72 is slower than the mask costs it (no mask
+at 72: 8.61 ms; at 64: 5.39). Kept here so that the row can be timed again on another card or
+cuDNN.
+
 Handed the (B, 1, N, N) mask, cuDNN flash attention adds it as a bias; on an H200 (2026-12-25,
 bench/bench_attn_mask.py) one layer took 8.62 ms that way and 5.55 ms with no mask. A mask is an
 additive bias of 0 or -inf, and a bias that is a sum of a few outer products is exactly a few more
@@ -87,9 +93,8 @@ def feature_attention(q: jax.Array, k: jax.Array, v: jax.Array, feats: MaskFeatu
   width = padded_head_dim(hd, extra, multiple)
   fill = width - hd - extra
   if implementation == "cudnn" and width > CUDNN_MAX_HEAD_DIM:
-    raise ValueError(f"attention_impl cudnn_features: head width {hd} + {extra} mask features "
-                     f"pads to {width}, above cuDNN's {CUDNN_MAX_HEAD_DIM}; use attention_impl "
-                     "cudnn")
+    raise ValueError(f"mask features under cudnn: head width {hd} + {extra} mask features "
+                     f"pads to {width}, above cuDNN's {CUDNN_MAX_HEAD_DIM}")
 
   def widen(x, f):
     f = jnp.broadcast_to(f[:, :, None, :], (b, n, h, extra)).astype(x.dtype)
