@@ -20,7 +20,8 @@ that is a multiple of 8 (zeros in v); the output and the gradients drop the padd
 A query row whose every key is masked (the task prefix when an example has no instruction) gets
 uniform weights over all keys under the masked call (every logit at the float32 minimum); here
 such rows are found from the rule mask and the key mask and given the mean of v, as there.
-The features are built once per forward pass (``mask_features``) and shared by every layer.
+``mask_features`` builds them once from the static rule mask and the key mask, for any number
+of ``feature_attention`` calls (the model's layers, when it had the option).
 """
 
 from __future__ import annotations
