@@ -21,7 +21,7 @@ from train.eval import EvalConfig
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
            "finding_proprio", "finding_train_seed", "finding_recipe", "finding_dart_recipe",
-           "finding_model_size", "finding_cpu_smoke")
+           "finding_model_size", "finding_augment", "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -245,6 +245,24 @@ def test_shipped_presets_plan(name):
   if name == "finding_proprio":  # one dataset; the second finetune reads the joint angles
     assert steps[0]["demos_dir"] == steps[1]["demos_dir"]
     assert [_value(s["ft_args"], "--proprio") for s in steps] == ["none", "qpos"]
+  if name == "finding_augment":  # finding_train_seed's 300-demo run at seed 0, then less augmentation
+    assert len({s["demos_dir"] for s in steps}) == 1
+    plain = F.plan(cli(F.FindingsConfig, ["--preset", "finding_train_seed"]))[0]
+    assert plain["variant"]["name"] == "300 demos, training seed 0"
+    pathless = lambda s: [a.replace(str(Path(s["ft_dir"]).parent), "OUT") for a in s["ft_args"]
+                          if "/demos/" not in a]
+    assert pathless(steps[0]) == pathless(plain)
+    assert steps[0]["demos_args"][4:] == plain["demos_args"][4:]
+    augs = [cli(FinetuneConfig, s["ft_args"]).augment for s in steps]
+    seed_aug = cli(FinetuneConfig, ["--preset", "ft_default"]).augment
+    assert augs == [seed_aug,
+                    dataclasses.replace(seed_aug, crop_scale=(1.0, 1.0), crop_ratio=(1.0, 1.0)),
+                    dataclasses.replace(seed_aug, enabled=False)]
+    assert seed_aug.enabled and seed_aug.crop_scale == (0.8, 1.0)
+    # the same runs but for the augmentation
+    ft = [cli(FinetuneConfig, s["ft_args"]) for s in steps]
+    assert all(dataclasses.replace(f, augment=seed_aug, out="") ==
+               dataclasses.replace(ft[0], out="") for f in ft[1:])
 
 
 # ------------------------------------------------------------------ report pieces
