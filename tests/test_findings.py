@@ -253,6 +253,11 @@ def test_shipped_presets_plan(name):
                           if "/demos/" not in a]
     assert pathless(steps[0]) == pathless(plain)
     assert steps[0]["demos_args"][4:] == plain["demos_args"][4:]
+    # paired with the headline's eval: the same episodes, cap and renderer; the same held-out demos
+    evals = lambda s: [a for a in s["eval_args"] if str(Path(s["eval_dir"]).parent) not in a
+                       and a != s["variant"]["name"]]
+    assert all(evals(s) == evals(plain) for s in steps)
+    assert all(s["val"]["demos"] == plain["val"]["demos"] is not None for s in steps)
     augs = [cli(FinetuneConfig, s["ft_args"]).augment for s in steps]
     seed_aug = cli(FinetuneConfig, ["--preset", "ft_default"]).augment
     assert augs == [seed_aug,
