@@ -32,6 +32,13 @@ def _value(args, flag, default=None):
   return args[args.index(flag) + 1] if flag in args else default
 
 
+def _ft_args_pathless(step):
+  """A plan step's finetune arguments without where it writes (its run dir) or reads demos, so
+  two experiments' runs of one recipe compare equal."""
+  out = str(Path(step["ft_dir"]).parent)
+  return [a.replace(out, "OUT") for a in step["ft_args"] if "/demos/" not in a]
+
+
 def test_flags_lists_bools_nested_none():
   flags = F.to_flags({"cameras": ["primary"], "remat": True, "bf16": False,
                       "optim": {"lr": 1e-4, "frozen_keys": []},
@@ -209,16 +216,14 @@ def test_shipped_presets_plan(name):
     # the same runs as theirs but for where they are written: the seed's-recipe half can be read
     # from finding_train_seed's DART group, and each Octo run differs from finding_recipe's only
     # in its demos
-    pathless = lambda s, out: [a.replace(out, "OUT") for a in s["ft_args"] if "/demos/" not in a]
-    out = lambda x: str(Path(x["ft_dir"]).parent)
     for mine, theirs in zip(steps, dart + recipe[3:]):
-      assert pathless(mine, out(mine)) == pathless(theirs, out(theirs))
+      assert _ft_args_pathless(mine) == _ft_args_pathless(theirs)
     # Octo's optimiser also at seeds 3 and 4 (its first three runs spread widely): seed 2's run
     # but for the seed
     assert [(s["variant"]["group"], _value(s["ft_args"], "--seed")) for s in steps[5:]] == [
         ("Octo's recipe", seed) for seed in ("2", "3", "4")]
     def but_seed(s):
-      args = pathless(s, out(s))
+      args = _ft_args_pathless(s)
       i = args.index("--seed")
       return args[:i] + args[i + 2:]
     assert all(but_seed(s) == but_seed(steps[5]) for s in steps[6:])
@@ -228,14 +233,12 @@ def test_shipped_presets_plan(name):
     assert len({s["demos_dir"] for s in steps}) == 1
     plain = F.plan(cli(F.FindingsConfig, ["--preset", "finding_train_seed"]))[:3]
     assert [s["variant"]["group"] for s in plain] == ["300 demos"] * 3
-    pathless = lambda s: [a.replace(str(Path(s["ft_dir"]).parent), "OUT") for a in s["ft_args"]
-                          if "/demos/" not in a]
-    assert [pathless(s) for s in steps[:3]] == [pathless(s) for s in plain]
+    assert [_ft_args_pathless(s) for s in steps[:3]] == [_ft_args_pathless(s) for s in plain]
     assert steps[0]["demos_args"][4:] == plain[0]["demos_args"][4:]
     assert [_value(s["ft_args"], "--model") for s in steps] == ["octo_small"] * 3 + ["octo_base"] * 3
     for small, base in zip(steps[:3], steps[3:]):  # the same run but for the model
-      swap = [("octo_base" if a == "octo_small" else a) for a in pathless(small)]
-      assert swap == pathless(base)
+      swap = [("octo_base" if a == "octo_small" else a) for a in _ft_args_pathless(small)]
+      assert swap == _ft_args_pathless(base)
     assert F.models_run(cfg, [{"variant": s["variant"]["name"]} for s in steps]) == \
         "octo_small / octo_base"
     assert F.models_run(cfg, [{"variant": steps[4]["variant"]["name"]}]) == "octo_base"
@@ -249,9 +252,7 @@ def test_shipped_presets_plan(name):
     assert len({s["demos_dir"] for s in steps}) == 1
     plain = F.plan(cli(F.FindingsConfig, ["--preset", "finding_train_seed"]))[0]
     assert plain["variant"]["name"] == "300 demos, training seed 0"
-    pathless = lambda s: [a.replace(str(Path(s["ft_dir"]).parent), "OUT") for a in s["ft_args"]
-                          if "/demos/" not in a]
-    assert pathless(steps[0]) == pathless(plain)
+    assert _ft_args_pathless(steps[0]) == _ft_args_pathless(plain)
     assert steps[0]["demos_args"][4:] == plain["demos_args"][4:]
     # paired with the headline's eval: the same episodes, cap and renderer; the same held-out demos
     evals = lambda s: [a for a in s["eval_args"] if str(Path(s["eval_dir"]).parent) not in a
