@@ -25,7 +25,8 @@
 # Each launch runs to the end of its 300K steps and its final eval: 63-77 s on the fast host,
 # ~110-125 s on the slow one (whose launches were cut at 120 s, before their summary lines), so a
 # stage may take 150 s and four launches fit a DEADLINE=540 call; the time to success is read
-# from the eval lines either way.
+# from the eval lines either way. On the slowest H200s (2026-12-25) a shipped launch needed over
+# 150 s: there use SECS=175 with three names.
 # Usage on the device:  source bench/device_env.sh && DEADLINE=540 bash bench/gpu_sac_cold.sh
 #   (NAMES="..." picks launches and their order, as many as DEADLINE reaches)
 # The table is printed last; full logs are in $OUT/sac_cold.tgz.
