@@ -21,7 +21,7 @@ from train.eval import EvalConfig
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = ("finding_cameras", "finding_demo_mode", "finding_num_demos", "finding_dart",
            "finding_proprio", "finding_train_seed", "finding_recipe", "finding_dart_recipe",
-           "finding_model_size", "finding_augment", "finding_cpu_smoke")
+           "finding_model_size", "finding_augment", "finding_chunk_exec", "finding_cpu_smoke")
 
 
 # ------------------------------------------------------------------ flags
@@ -158,6 +158,95 @@ def test_plan_only_runs_the_named_variants(tmp_path):
     F.plan(cli(F.FindingsConfig, ["--preset", str(preset), "--only", "det_demos, wrist"]))
 
 
+def test_plan_variants_that_change_only_the_eval_share_one_finetune(tmp_path):
+  preset = tmp_path / "mine.json"
+  preset.write_text(json.dumps({
+      "variants": [{"name": "a"}, {"name": "b", "eval": {"actions_per_chunk": 2}},
+                   {"name": "c", "ft": {"cameras": ["primary"]}},
+                   {"name": "d", "demos": {"num_episodes": 9}, "eval": {"actions_per_chunk": 4}},
+                   {"name": "e", "ft": {"cameras": ["primary"]}, "eval": {"num_samples": 2}}],
+      "num_episodes": 5, "out": str(tmp_path / "o")}))
+  steps = F.plan(cli(F.FindingsConfig, ["--preset", str(preset), "--val-episodes", "3"]))
+  out = tmp_path / "o"
+  assert [s["ft_dir"] for s in steps] == [out / n / "ft" for n in ("a", "a", "c", "d", "c")]
+  assert [s["ft_shared_with"] for s in steps] == [None, "a", None, None, "c"]
+  for s in steps:  # the shared run's own arguments; each variant evaluates that run's export
+    owner = next(o for o in steps if o["ft_dir"] == s["ft_dir"])
+    assert s["ft_args"] == owner["ft_args"]
+    assert _value(s["eval_args"], "--checkpoint") == str(s["ft_dir"] / "export")
+    assert _value(s["eval_args"], "--out") == str(out / s["variant"]["slug"] / "eval")
+  # --only: the run is found in its owner's dir even when the owner is not selected
+  some = F.plan(cli(F.FindingsConfig, ["--preset", str(preset), "--val-episodes", "3",
+                                       "--only", "b,e"]))
+  assert [(s["ft_dir"], s["ft_args"], s["ft_shared_with"]) for s in some] == [
+      (t["ft_dir"], t["ft_args"], t["ft_shared_with"]) for t in (steps[1], steps[4])]
+  # repeats of one recipe (a group) must be separate runs, not one run evaluated twice
+  preset.write_text(json.dumps({"variants": [{"name": "s0", "group": "g"},
+                                             {"name": "s0 again", "group": "g"}]}))
+  with pytest.raises(ConfigError, match=rf"{preset}: variants 's0' and 's0 again' share one "
+                                        r"finetune but are both in group 'g'"):
+    F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+
+
+def test_run_trains_a_shared_finetune_once(tmp_path, monkeypatch, capsys):
+  """The orchestration with the stages stubbed: two variants that differ only in the eval make
+  one dataset and one finetune, and two evals of that finetune's export."""
+  from train import collect_demos, octo_ft
+  from train import eval as eval_cli
+
+  calls = {"demos": [], "ft": [], "eval": []}
+
+  def fake_demos(args):
+    d = Path(_value(args, "--out"))
+    d.mkdir(parents=True)
+    (d / "meta.json").write_text(json.dumps({"num_episodes": 4, "num_frames": 12,
+                                             "provenance": {"deterministic": False}}))
+    calls["demos"].append(d)
+
+  def fake_ft(args):
+    d = Path(_value(args, "--out"))
+    (d / "export").mkdir(parents=True)
+    (d / "metrics.jsonl").write_text('{"step": 3, "loss": 0.5}\n')
+    calls["ft"].append(d)
+    return {"status": "done"}
+
+  def fake_eval(args):
+    k = int(_value(args, "--actions-per-chunk", 1))
+    d = Path(_value(args, "--out"))
+    calls["eval"].append((Path(_value(args, "--checkpoint")), k))
+    wins = [1, 1, 0, 0] if k == 1 else [1, 0, 0, 0]
+    d.parent.mkdir(parents=True, exist_ok=True)
+    _eval_csv(d, _value(args, "--name"), wins, range(4), seed=0)
+    n = sum(wins)
+    pooled = {"rate": n / 4, "ci_low": 0.0, "ci_high": 1.0, "successes": n, "episodes": 4,
+              "mean_steps": 9.0}
+    (d / "summary.json").write_text(json.dumps({"pooled": pooled, "per_seed": [pooled],
+                                                "seeds": [0], "num_envs": 4}))
+
+  monkeypatch.setattr(collect_demos, "main", fake_demos)
+  monkeypatch.setattr(octo_ft, "main", fake_ft)
+  monkeypatch.setattr(eval_cli, "main", fake_eval)
+  preset = tmp_path / "mine.json"
+  preset.write_text(json.dumps({
+      "variants": [{"name": "k1"}, {"name": "k2", "eval": {"actions_per_chunk": 2}}],
+      "num_episodes": 4, "num_envs": 4, "seeds": "0", "out": str(tmp_path / "o")}))
+  argv = ["--preset", str(preset), "--no-progress"]
+  doc = F.run(cli(F.FindingsConfig, argv), argv)
+  ft_dir = tmp_path / "o" / "k1" / "ft"
+  assert len(calls["demos"]) == 1 and calls["ft"] == [ft_dir]
+  assert calls["eval"] == [(ft_dir / "export", 1), (ft_dir / "export", 2)]
+  assert "'k2': finetune shared with 'k1': " in capsys.readouterr().out
+  r1, r2 = doc["rows"]
+  assert r1["ft"]["shared_with"] is None and r2["ft"]["shared_with"] == "k1"
+  assert r1["ft"]["dir"] == r2["ft"]["dir"] == str(ft_dir) and "ft_s" not in r2["timings_s"]
+  # one run's losses are not set against themselves; the p is the eval setting's on that run
+  assert doc["loss_note"] == ""
+  assert doc["paired_note"].endswith(
+      "'k2' shares the finetune of 'k1', so its p tests the eval settings on that one checkpoint; "
+      "another training run may answer otherwise.")
+  assert compare.CHECKPOINTS_NOT_RECIPES not in doc["paired_note"]
+
+
 def test_plan_val_episodes_share_one_held_out_dataset(tmp_path):
   variants = [{"name": "a", "demos": {"num_episodes": 3}}, {"name": "b"}]
   base = ["--out", str(tmp_path / "o"), "--demo-seed", "5"]
@@ -269,6 +358,23 @@ def test_shipped_presets_plan(name):
     ft = [cli(FinetuneConfig, s["ft_args"]) for s in steps]
     assert all(dataclasses.replace(f, augment=seed_aug, out="") ==
                dataclasses.replace(ft[0], out="") for f in ft[1:])
+  if name == "finding_chunk_exec":  # the headline's run, trained once, evaluated three ways
+    plain = F.plan(cli(F.FindingsConfig, ["--preset", "finding_train_seed"]))[0]
+    assert _ft_args_pathless(steps[0]) == _ft_args_pathless(plain)
+    assert steps[0]["demos_args"][4:] == plain["demos_args"][4:]
+    assert len({s["ft_dir"] for s in steps}) == 1
+    assert [s["ft_shared_with"] for s in steps] == [None] + [steps[0]["variant"]["name"]] * 2
+    assert [cli(EvalConfig, s["eval_args"]).actions_per_chunk for s in steps] == [1, 2, 4]
+    assert cli(EvalConfig, plain["eval_args"]).actions_per_chunk == 1  # the default's value
+
+    def evals(s):  # the eval's arguments less its paths, name and --actions-per-chunk
+      a = list(s["eval_args"])
+      if "--actions-per-chunk" in a:
+        i = a.index("--actions-per-chunk")
+        del a[i:i + 2]
+      return [x for x in a if "runs/findings/" not in x and x != s["variant"]["name"]]
+
+    assert all(evals(s) == evals(plain) for s in steps)
 
 
 # ------------------------------------------------------------------ report pieces

@@ -3,7 +3,9 @@
 One experiment = one shared teacher and a list of VARIANTS. For each variant, in order:
 
   demos    ``train.collect_demos`` (a dataset is reused by every variant whose demo settings match)
-  finetune ``train.octo_ft`` with the variant's overrides (``--num-envs 0``: no eval of its own)
+  finetune ``train.octo_ft`` with the variant's overrides (``--num-envs 0``: no eval of its own;
+           variants whose demos and finetune settings match share one run, so a variant that
+           changes only the eval costs an eval, not a training run)
   eval     ``train.eval --policy octo --checkpoint <ft run>/export`` on the experiment's seeds,
            so every variant is scored on the very same episodes
 
@@ -345,9 +347,9 @@ def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
   from train.eval import parse_seeds
 
   where = _where(cfg)
-  variants = select_variants(check_variants(cfg.variants, where,
-                                           {"demos": cfg.demos, "ft": cfg.ft, "eval": cfg.eval}),
-                             cfg.only, where)
+  checked = check_variants(cfg.variants, where,
+                           {"demos": cfg.demos, "ft": cfg.ft, "eval": cfg.eval})
+  variants = select_variants(checked, cfg.only, where)
   parse_seeds(cfg.seeds)
   if cfg.num_envs < 1:
     raise ConfigError(f"--num-envs must be >= 1 (got {cfg.num_envs})")
@@ -360,24 +362,46 @@ def plan(cfg: FindingsConfig) -> list[dict[str, Any]]:
   val = val_demos(cfg, out)
   if val is not None:
     _parse("demos", val["args"], f"{where}: --val-episodes {cfg.val_episodes}: demos")
+  trains_in = shared_finetunes(cfg, checked, out, val and val["dir"])
   steps = []
   for v in variants:
     demos = demos_overrides(cfg, v)
     key, name = demos_key(cfg, demos)
     data_dir = out / "demos" / name
     vdir = out / v["slug"]
+    owner = trains_in[v["slug"]]
+    ft_dir = out / owner["slug"] / "ft"
     step = {"variant": v, "demos_key": key, "demos_dir": data_dir,
             "demos_args": demos_args(cfg, demos, data_dir), "demos": demos,
-            "ft_dir": vdir / "ft",
-            "ft_args": ft_args(cfg, v, data_dir, vdir / "ft", val and val["dir"]),
+            "ft_dir": ft_dir,
+            "ft_args": ft_args(cfg, v, data_dir, ft_dir, val and val["dir"]),
+            "ft_shared_with": None if owner is v else owner["name"],
             "val": val,
             "eval_dir": vdir / "eval",
-            "eval_args": eval_args(cfg, v, vdir / "ft" / "export", vdir / "eval")}
+            "eval_args": eval_args(cfg, v, ft_dir / "export", vdir / "eval")}
     # a dry parse: bad values fail now, not after hours of an earlier variant
     for stage in STAGES:
       _parse(stage, step[f"{stage}_args"], f"{where}: variant {v['name']!r}: {stage}")
     steps.append(step)
   return steps
+
+
+def shared_finetunes(cfg: FindingsConfig, variants: Sequence[Mapping[str, Any]], out: Path,
+                     val_dataset: Path | None) -> dict[str, Mapping[str, Any]]:
+  """slug -> the variant whose finetune dir it trains in: the preset's first variant with the
+  same demos and finetune arguments. Over the whole preset, not the ``--only`` selection, so a
+  run is found again whichever variants a call selects."""
+  first: dict[str, Mapping[str, Any]] = {}
+  owner = {}
+  for v in variants:
+    _, name = demos_key(cfg, demos_overrides(cfg, v))
+    key = json.dumps(ft_args(cfg, v, out / "demos" / name, Path("<run dir>"), val_dataset))
+    owner[v["slug"]] = o = first.setdefault(key, v)
+    if o is not v and v["group"] and v["group"] == o["group"]:
+      raise ConfigError(f"{_where(cfg)}: variants {o['name']!r} and {v['name']!r} share one "
+                        f"finetune but are both in group {v['group']!r}, whose variants must be "
+                        "separate training runs (give them other ft settings, e.g. ft.seed)")
+  return owner
 
 
 def _parse(stage: str, args: Sequence[str], where: str) -> Any:
@@ -502,8 +526,10 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
     facts = dataset_facts(data_dir)
 
     # finetune: octo_ft resumes an interrupted run in the same dir by itself
+    shared = st["ft_shared_with"]
     if _stage_done(ft_dir, st["ft_args"], "export"):
-      print(f"[findings] {tag}: finetune already done: {ft_dir}", flush=True)
+      how = f"shared with {shared!r}" if shared else "already done"
+      print(f"[findings] {tag}: finetune {how}: {ft_dir}", flush=True)
     else:
       t0 = _banner(f"{tag}: finetune ({shlex.join(st['ft_args'][6:])})")
       res = octo_ft.main(st["ft_args"])
@@ -533,7 +559,8 @@ def run(cfg: FindingsConfig, argv: Sequence[str] | None = None) -> dict[str, Any
         "overrides": {
             s: v[s] for s in STAGES},
         "demos": {**facts, "dir": str(data_dir), "reused": reused, "settings": st["demos"]},
-        "ft": {"dir": str(ft_dir), "final_loss": loss, "final_loss_step": loss_step,
+        "ft": {"dir": str(ft_dir), "shared_with": shared,
+               "final_loss": loss, "final_loss_step": loss_step,
                "final_val_loss": val_loss, "final_val_loss_step": val_step,
                "args": st["ft_args"]},
         "eval": {"dir": str(eval_dir), "pooled": summary["pooled"], "per_seed": summary["per_seed"],
@@ -641,6 +668,10 @@ def loss_note(rows: Sequence[Mapping[str, Any]], key: str = "final_loss",
           f"the {noun} loss does not rank the policies.")
 
 
+def _ft_dir(row: Mapping[str, Any]) -> str | None:
+  return (row.get("ft") or {}).get("dir")
+
+
 def paired_notes(rows: list[dict[str, Any]]) -> str:
   """Each later variant against the first, episode by episode (the evals share their episodes),
   with the exact McNemar p; stored in the rows as ``paired_vs_first``."""
@@ -667,9 +698,18 @@ def paired_notes(rows: list[dict[str, Any]]) -> str:
     notes.append(f"{c.only_b} episodes succeed only with {r['variant']!r} and {c.only_a} only "
                  f"with {first['variant']!r} ({c.both} both, {c.neither} neither; exact "
                  f"McNemar {p_equals(c.p_value)})")
-  paired_any = any("paired_vs_first" in r for r in rows[1:])
-  return ("Paired by episode: " + "; ".join(notes) + "."
-          + (" " + CHECKPOINTS_NOT_RECIPES if paired_any else ""))
+  paired = [r for r in rows[1:] if "paired_vs_first" in r]
+  one_run = [r for r in paired if _ft_dir(first) is not None and _ft_dir(r) == _ft_dir(first)]
+  caveat = []
+  if one_run:
+    one = len(one_run) == 1
+    caveat.append(
+        f"{', '.join(repr(r['variant']) for r in one_run)} share{'s' if one else ''} the "
+        f"finetune of {first['variant']!r}, so {'its' if one else 'their'} p tests the eval "
+        "settings on that one checkpoint; another training run may answer otherwise.")
+  if len(one_run) < len(paired):
+    caveat.append(CHECKPOINTS_NOT_RECIPES)
+  return "Paired by episode: " + "; ".join(notes) + "." + "".join(" " + c for c in caveat)
 
 
 def repeat_groups(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
@@ -742,10 +782,17 @@ def recipe_notes(rows: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]] 
 
 
 def loss_notes(rows: Sequence[Mapping[str, Any]]) -> str:
-  """The train-loss line, then the held-out-loss line when the finetunes logged one."""
-  notes = [loss_note(rows)]
-  if has_val(rows):
-    notes.append(loss_note(rows, "final_val_loss", "held-out loss"))
+  """The train-loss line, then the held-out-loss line when the finetunes logged one; variants
+  that share a finetune count once (its first), since their losses are one run's."""
+  runs, seen = [], set()
+  for r in rows:
+    run_dir = _ft_dir(r)
+    if run_dir is None or run_dir not in seen:
+      runs.append(r)
+      seen.add(run_dir)
+  notes = [loss_note(runs)]
+  if has_val(runs):
+    notes.append(loss_note(runs, "final_val_loss", "held-out loss"))
   return " ".join(n for n in notes if n)
 
 
