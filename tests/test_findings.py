@@ -180,12 +180,21 @@ def test_plan_variants_that_change_only_the_eval_share_one_finetune(tmp_path):
                                        "--only", "b,e"]))
   assert [(s["ft_dir"], s["ft_args"], s["ft_shared_with"]) for s in some] == [
       (t["ft_dir"], t["ft_args"], t["ft_shared_with"]) for t in (steps[1], steps[4])]
-  # repeats of one recipe (a group) must be separate runs, not one run evaluated twice
-  preset.write_text(json.dumps({"variants": [{"name": "s0", "group": "g"},
-                                             {"name": "s0 again", "group": "g"}]}))
-  with pytest.raises(ConfigError, match=rf"{preset}: variants 's0' and 's0 again' share one "
-                                        r"finetune but are both in group 'g'"):
-    F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+  # grouped variants are recipes' separate runs: never one run evaluated twice, within a group,
+  # through an ungrouped owner, or across groups (their Welch test assumes independent runs)
+  for variants, a, b in [
+      ([{"name": "s0", "group": "g"}, {"name": "s0 again", "group": "g"}], "s0", "s0 again"),
+      ([{"name": "base"}, {"name": "r1", "group": "g"}, {"name": "r2", "group": "g"}], "r1", "r2"),
+      ([{"name": "a0", "group": "A"},
+        {"name": "b0", "group": "B", "eval": {"actions_per_chunk": 2}}], "a0", "b0")]:
+    preset.write_text(json.dumps({"variants": variants}))
+    with pytest.raises(ConfigError, match=rf"{preset}: variants '{a}' \(group '\w'\) and '{b}' "
+                                          r"\(group '\w'\) would share one finetune"):
+      F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+  preset.write_text(json.dumps({"variants": [{"name": "base"}, {"name": "r1", "group": "g"},
+                                             {"name": "r2", "group": "g", "ft": {"seed": 1}}]}))
+  assert [s["ft_shared_with"] for s in F.plan(cli(F.FindingsConfig, ["--preset", str(preset)]))
+          ] == [None, "base", None]
 
 
 def test_run_trains_a_shared_finetune_once(tmp_path, monkeypatch, capsys):
@@ -206,7 +215,8 @@ def test_run_trains_a_shared_finetune_once(tmp_path, monkeypatch, capsys):
   def fake_ft(args):
     d = Path(_value(args, "--out"))
     (d / "export").mkdir(parents=True)
-    (d / "metrics.jsonl").write_text('{"step": 3, "loss": 0.5}\n')
+    loss = 0.7 if "overhead" in str(d) else 0.5
+    (d / "metrics.jsonl").write_text(json.dumps({"step": 3, "loss": loss}) + "\n")
     calls["ft"].append(d)
     return {"status": "done"}
 
@@ -245,6 +255,32 @@ def test_run_trains_a_shared_finetune_once(tmp_path, monkeypatch, capsys):
       "'k2' shares the finetune of 'k1', so its p tests the eval settings on that one checkpoint; "
       "another training run may answer otherwise.")
   assert compare.CHECKPOINTS_NOT_RECIPES not in doc["paired_note"]
+  # a rerun runs nothing again
+  F.run(cli(F.FindingsConfig, argv), argv)
+  assert len(calls["demos"]) == 1 and len(calls["ft"]) == 1 and len(calls["eval"]) == 2
+
+  # --only the sharer first: it trains in its owner's dir, which the full run then reuses; with
+  # another run beside the shared one, the loss note sets the runs apart, each by its best eval
+  for c in calls.values():
+    c.clear()
+  preset.write_text(json.dumps({
+      "variants": [{"name": "k2", "eval": {"actions_per_chunk": 2}}, {"name": "k1"},
+                   {"name": "overhead", "ft": {"cameras": ["primary"]}}],
+      "num_episodes": 4, "num_envs": 4, "seeds": "0", "out": str(tmp_path / "o2")}))
+  argv = ["--preset", str(preset), "--no-progress", "--only", "k1"]
+  F.run(cli(F.FindingsConfig, argv), argv)
+  ft_dir = tmp_path / "o2" / "k2" / "ft"
+  assert calls["ft"] == [ft_dir] and calls["eval"] == [(ft_dir / "export", 1)]
+  argv = argv[:-2]
+  doc = F.run(cli(F.FindingsConfig, argv), argv)
+  overhead_ft = tmp_path / "o2" / "overhead" / "ft"
+  assert calls["ft"] == [ft_dir, overhead_ft]
+  assert calls["eval"][1:] == [(ft_dir / "export", 2), (overhead_ft / "export", 1)]
+  # the shared run (loss 0.5) scores 1/4 as k2 and 2/4 as k1, the overhead run (0.7) 2/4: it
+  # is counted once, by its better eval, so the two runs tie, not "k2 lowest, overhead best"
+  assert doc["loss_note"] == ("2 variants tie on success (50.0%) while their final train "
+                              "losses differ (lowest: 'k1', 0.5000): the train loss does not "
+                              "tell them apart any better than the eval does."), doc["loss_note"]
 
 
 def test_plan_val_episodes_share_one_held_out_dataset(tmp_path):
@@ -375,6 +411,7 @@ def test_shipped_presets_plan(name):
       return [x for x in a if "runs/findings/" not in x and x != s["variant"]["name"]]
 
     assert all(evals(s) == evals(plain) for s in steps)
+    assert all(s["val"]["demos"] == plain["val"]["demos"] is not None for s in steps)
 
 
 # ------------------------------------------------------------------ report pieces

@@ -390,17 +390,24 @@ def shared_finetunes(cfg: FindingsConfig, variants: Sequence[Mapping[str, Any]],
                      val_dataset: Path | None) -> dict[str, Mapping[str, Any]]:
   """slug -> the variant whose finetune dir it trains in: the preset's first variant with the
   same demos and finetune arguments. Over the whole preset, not the ``--only`` selection, so a
-  run is found again whichever variants a call selects."""
+  run is found again whichever variants a call selects (but moving or dropping that first
+  variant moves the run). Grouped variants stand for separate training runs, since groups are
+  compared as recipes on their runs: two of them sharing one run is an error."""
   first: dict[str, Mapping[str, Any]] = {}
+  grouped: dict[str, Mapping[str, Any]] = {}  # finetune key -> the grouped variant that has it
   owner = {}
   for v in variants:
     _, name = demos_key(cfg, demos_overrides(cfg, v))
     key = json.dumps(ft_args(cfg, v, out / "demos" / name, Path("<run dir>"), val_dataset))
-    owner[v["slug"]] = o = first.setdefault(key, v)
-    if o is not v and v["group"] and v["group"] == o["group"]:
-      raise ConfigError(f"{_where(cfg)}: variants {o['name']!r} and {v['name']!r} share one "
-                        f"finetune but are both in group {v['group']!r}, whose variants must be "
-                        "separate training runs (give them other ft settings, e.g. ft.seed)")
+    owner[v["slug"]] = first.setdefault(key, v)
+    if v["group"]:
+      g = grouped.setdefault(key, v)
+      if g is not v:
+        raise ConfigError(
+            f"{_where(cfg)}: variants {g['name']!r} (group {g['group']!r}) and {v['name']!r} "
+            f"(group {v['group']!r}) would share one finetune, but grouped variants stand for "
+            "separate training runs (recipes are compared on their runs): give them other ft "
+            "settings (e.g. ft.seed) or leave \"group\" out")
   return owner
 
 
@@ -783,13 +790,14 @@ def recipe_notes(rows: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]] 
 
 def loss_notes(rows: Sequence[Mapping[str, Any]]) -> str:
   """The train-loss line, then the held-out-loss line when the finetunes logged one; variants
-  that share a finetune count once (its first), since their losses are one run's."""
-  runs, seen = [], set()
-  for r in rows:
-    run_dir = _ft_dir(r)
-    if run_dir is None or run_dir not in seen:
-      runs.append(r)
-      seen.add(run_dir)
+  that share a finetune count once (by their most successful eval), since their losses are
+  one run's."""
+  runs: dict[Any, Mapping[str, Any]] = {}
+  for i, r in enumerate(rows):
+    key = _ft_dir(r) or i
+    if key not in runs or r["eval"]["pooled"]["rate"] > runs[key]["eval"]["pooled"]["rate"]:
+      runs[key] = r
+  runs = list(runs.values())
   notes = [loss_note(runs)]
   if has_val(runs):
     notes.append(loss_note(runs, "final_val_loss", "held-out loss"))
@@ -864,7 +872,7 @@ def report(cfg: FindingsConfig, rows: list[dict[str, Any]], out: Path,
   write_json(out / "findings.json", doc)
   plots_written = "".join(f", {p.name}" for p in (png, recipes_png) if p is not None)
   print(f"\n[findings] wrote {out}/: FINDINGS.md, findings.json{plots_written}; per variant: "
-        "<variant>/ft, <variant>/eval; demos/")
+        "<variant>/ft (or the run it shares), <variant>/eval; demos/")
   print(f"\n{cfg.title or 'Findings'}: {scale}\n")
   if paired:
     print(paired + "\n")
