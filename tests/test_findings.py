@@ -39,6 +39,19 @@ def _ft_args_pathless(step):
   return [a.replace(out, "OUT") for a in step["ft_args"] if "/demos/" not in a]
 
 
+def _eval_args_pathless(step, without=()):
+  """A plan step's eval arguments without its experiment's paths (its checkpoint, which may be
+  another variant's run, and its out), its name, and the flags in ``without`` with their values,
+  so two experiments' evals on the same episodes compare equal."""
+  args = list(step["eval_args"])
+  for flag in without:
+    if flag in args:
+      i = args.index(flag)
+      del args[i:i + 2]
+  out = str(Path(step["eval_dir"]).parents[1])
+  return [a for a in args if out not in a and a != step["variant"]["name"]]
+
+
 def test_flags_lists_bools_nested_none():
   flags = F.to_flags({"cameras": ["primary"], "remat": True, "bf16": False,
                       "optim": {"lr": 1e-4, "frozen_keys": []},
@@ -380,9 +393,7 @@ def test_shipped_presets_plan(name):
     assert _ft_args_pathless(steps[0]) == _ft_args_pathless(plain)
     assert steps[0]["demos_args"][4:] == plain["demos_args"][4:]
     # paired with the headline's eval: the same episodes, cap and renderer; the same held-out demos
-    evals = lambda s: [a for a in s["eval_args"] if str(Path(s["eval_dir"]).parent) not in a
-                       and a != s["variant"]["name"]]
-    assert all(evals(s) == evals(plain) for s in steps)
+    assert all(_eval_args_pathless(s) == _eval_args_pathless(plain) for s in steps)
     assert all(s["val"]["demos"] == plain["val"]["demos"] is not None for s in steps)
     augs = [cli(FinetuneConfig, s["ft_args"]).augment for s in steps]
     seed_aug = cli(FinetuneConfig, ["--preset", "ft_default"]).augment
@@ -402,15 +413,8 @@ def test_shipped_presets_plan(name):
     assert [s["ft_shared_with"] for s in steps] == [None] + [steps[0]["variant"]["name"]] * 2
     assert [cli(EvalConfig, s["eval_args"]).actions_per_chunk for s in steps] == [1, 2, 4]
     assert cli(EvalConfig, plain["eval_args"]).actions_per_chunk == 1  # the default's value
-
-    def evals(s):  # the eval's arguments less its paths, name and --actions-per-chunk
-      a = list(s["eval_args"])
-      if "--actions-per-chunk" in a:
-        i = a.index("--actions-per-chunk")
-        del a[i:i + 2]
-      return [x for x in a if "runs/findings/" not in x and x != s["variant"]["name"]]
-
-    assert all(evals(s) == evals(plain) for s in steps)
+    but_k = ("--actions-per-chunk",)
+    assert all(_eval_args_pathless(s, but_k) == _eval_args_pathless(plain, but_k) for s in steps)
     assert all(s["val"]["demos"] == plain["val"]["demos"] is not None for s in steps)
 
 
